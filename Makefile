@@ -1,0 +1,35 @@
+# The two commands: `make train` (the main job) and `make test`. Both install into .venv.
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export JAX_PLATFORMS ?= cpu
+
+.PHONY: install test lint train clean
+
+$(PY):
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=python3)"; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): $(PY) pyproject.toml
+	$(PY) -m pip install --upgrade pip
+	$(PY) -m pip install -e '.[dev]'
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check cfjax experiments tests benchmarks
+	$(VENV)/bin/ruff format --check cfjax experiments tests benchmarks
+
+test: $(STAMP)
+	$(MAKE) lint
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q
+	JAX_PLATFORMS=cpu XLA_FLAGS=--xla_force_host_platform_device_count=8 \
+		$(PY) -m pytest -q -m multidevice
+
+train: $(STAMP)
+	JAX_PLATFORMS=cpu $(PY) -m experiments.main
+
+clean:
+	rm -rf $(VENV) .pytest_cache
