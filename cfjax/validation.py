@@ -78,6 +78,4 @@ def check_fields(obj: Any, specs: dict[str, str], finite: bool = True) -> ShapeC
 
 def field_specs(cls: type) -> dict[str, str]:
     """The `shape` metadata of every dataclass field that has one."""
-    return {
-        f.name: f.metadata["shape"] for f in dataclasses.fields(cls) if "shape" in f.metadata
-    }
+    return {f.name: f.metadata["shape"] for f in dataclasses.fields(cls) if "shape" in f.metadata}

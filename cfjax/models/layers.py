@@ -1,0 +1,226 @@
+"""Shared building blocks with PyTorch-compatible numerics and parameter layouts.
+
+Conventions (fixture README, "Naming conventions"):
+- `nnx.Linear` kernels are (in, out): the transpose of a torch `Linear.weight` (out, in).
+- `MultiheadAttention` keeps torch's packed input projection: one (D, 3D) kernel whose
+  columns are [W_q | W_k | W_v]; head h uses features h*D/H ... (h+1)*D/H - 1; the softmax
+  scale is 1/sqrt(D/H).
+- GELU is exact (erf), as `torch.nn.GELU()`; `jax.nn.gelu` defaults to the tanh form.
+- Affine LayerNorms use eps 1e-5 (torch default) and the two-pass variance.
+- `GRUCell` follows torch's gate order (r, z, n) and keeps both bias vectors.
+
+Dropout is functional: every stochastic layer takes a `dropout_key` (a PRNG key, or None for
+evaluation), so modules hold no RNG state and can run inside `lax.scan`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+from jaxtyping import Array, Bool, Float, Int
+
+TORCH_LN_EPS = 1e-5
+
+
+def gelu(x: Array) -> Array:
+    """Exact GELU x * Phi(x), matching `torch.nn.GELU()`."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+def dropout(x: Array, rate: float, key: jax.Array | None) -> Array:
+    """Inverted dropout; identity when `key` is None or `rate` is 0 (evaluation)."""
+    if key is None or rate <= 0.0:
+        return x
+    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    return jnp.where(keep, x / (1.0 - rate), jnp.zeros_like(x))
+
+
+def split_key(key: jax.Array | None, num: int) -> list[jax.Array | None]:
+    """`jax.random.split` that passes None (no dropout) through."""
+    if key is None:
+        return [None] * num
+    return list(jax.random.split(key, num))
+
+
+def layer_norm(
+    features: int, *, rngs: nnx.Rngs, eps: float = TORCH_LN_EPS, affine: bool = True
+) -> nnx.LayerNorm:
+    """LayerNorm with torch numerics (two-pass variance); `affine=False` has no parameters."""
+    return nnx.LayerNorm(
+        features,
+        epsilon=eps,
+        use_bias=affine,
+        use_scale=affine,
+        use_fast_variance=False,
+        rngs=rngs,
+    )
+
+
+def sincos_embedding(positions: Float[Array, "*N"], dim: int) -> Float[Array, "*N D"]:
+    """[sin(p f_0..f_{D/2-1}), cos(p f_0..)] with f_i = exp(-ln(10000) i / (D/2)).
+
+    Sines first, then cosines, no interleaving (the release's `SinCosTimePosEmb` and the
+    DiT's timestep sinusoid). Computed in float32 like torch, whatever the input dtype.
+    """
+    if dim % 2:
+        raise ValueError(f"sincos_embedding: dim must be even, got {dim}")
+    half = dim // 2
+    freqs = jnp.exp(-math.log(10000.0) * jnp.arange(half, dtype=jnp.float32) / half)
+    angles = jnp.asarray(positions, jnp.float32)[..., None] * freqs
+    return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], -1)
+
+
+class MLP(nnx.Module):
+    """fc2(act(fc1(x))) with dropout after the activation (torch `Sequential` / timm `Mlp`)."""
+
+    def __init__(
+        self,
+        in_features: int,
+        hidden_features: int,
+        out_features: int,
+        *,
+        activation=gelu,
+        dropout_rate: float = 0.0,
+        rngs: nnx.Rngs,
+    ):
+        self.fc1 = nnx.Linear(in_features, hidden_features, rngs=rngs)
+        self.fc2 = nnx.Linear(hidden_features, out_features, rngs=rngs)
+        self.activation = activation
+        self.dropout_rate = dropout_rate
+
+    def __call__(self, x: Float[Array, "... Din"], dropout_key=None) -> Float[Array, "... Dout"]:
+        h = dropout(self.activation(self.fc1(x)), self.dropout_rate, dropout_key)
+        return self.fc2(h)
+
+
+class MultiheadAttention(nnx.Module):
+    """`torch.nn.MultiheadAttention` (batch-first, no bias_kv, same q/k/v width).
+
+    softmax((x W_q + b_q)(c W_k + b_k)^T / sqrt(D/H)) (c W_v + b_v), heads concatenated,
+    then `out_proj`. Dropout (rate `dropout_rate`) acts on the attention weights, as torch.
+    `project_kv` / `attend` split the call so that a context shared by many queries (the
+    scene tokens over the Chain's time steps) is projected once.
+    """
+
+    def __init__(self, d_model: int, num_heads: int, *, dropout_rate: float = 0.0, rngs):
+        if d_model % num_heads:
+            raise ValueError(
+                f"MultiheadAttention: d_model {d_model} not divisible by num_heads {num_heads}"
+            )
+        self.d_model = d_model
+        self.num_heads = num_heads
+        self.dropout_rate = dropout_rate
+        self.in_proj = nnx.Linear(d_model, 3 * d_model, rngs=rngs)
+        self.out_proj = nnx.Linear(d_model, d_model, rngs=rngs)
+
+    def _heads(self, x: Array) -> Array:
+        return x.reshape(x.shape[:-1] + (self.num_heads, self.d_model // self.num_heads))
+
+    def _project(self, x: Array, part: int) -> Array:
+        d = self.d_model
+        kernel = self.in_proj.kernel[...][:, part * d : (part + 1) * d]
+        bias = self.in_proj.bias[...][part * d : (part + 1) * d]
+        return self._heads(x @ kernel + bias)
+
+    def project_kv(
+        self, context: Float[Array, "*B N D"]
+    ) -> tuple[Float[Array, "*B N H hd"], Float[Array, "*B N H hd"]]:
+        """Keys and values of the context, split into heads."""
+        return self._project(context, 1), self._project(context, 2)
+
+    def attend(
+        self,
+        query: Float[Array, "*B Q D"],
+        keys: Float[Array, "*B N H hd"],
+        values: Float[Array, "*B N H hd"],
+        mask: Bool[Array, "*B N"] | None = None,
+        dropout_key: jax.Array | None = None,
+    ) -> Float[Array, "*B Q D"]:
+        """Attention of `query` over projected keys / values; `mask` True = attend."""
+        q = self._project(query, 0)
+        scale = 1.0 / math.sqrt(self.d_model // self.num_heads)
+        logits = jnp.einsum("...qhd,...khd->...hqk", q, keys) * scale
+        if mask is not None:
+            logits = jnp.where(mask[..., None, None, :], logits, jnp.finfo(logits.dtype).min)
+        weights = dropout(jax.nn.softmax(logits, axis=-1), self.dropout_rate, dropout_key)
+        out = jnp.einsum("...hqk,...khd->...qhd", weights, values)
+        return self.out_proj(out.reshape(out.shape[:-2] + (self.d_model,)))
+
+    def __call__(
+        self,
+        query: Float[Array, "*B Q D"],
+        context: Float[Array, "*B N D"] | None = None,
+        mask: Bool[Array, "*B N"] | None = None,
+        dropout_key: jax.Array | None = None,
+    ) -> Float[Array, "*B Q D"]:
+        """Cross-attention to `context` (self-attention when it is None)."""
+        keys, values = self.project_kv(query if context is None else context)
+        return self.attend(query, keys, values, mask, dropout_key)
+
+
+class GRUCell(nnx.Module):
+    """`torch.nn.GRUCell`, gate order (r, z, n), separate input and hidden biases.
+
+    r = sigma(W_ir x + b_ir + W_hr h + b_hr), z = sigma(W_iz x + b_iz + W_hz h + b_hz),
+    n = tanh(W_in x + b_in + r (W_hn h + b_hn)), h' = (1 - z) n + z h.
+    """
+
+    def __init__(self, in_features: int, hidden_features: int, *, rngs: nnx.Rngs):
+        self.hidden_features = hidden_features
+        self.input_proj = nnx.Linear(in_features, 3 * hidden_features, rngs=rngs)
+        self.hidden_proj = nnx.Linear(hidden_features, 3 * hidden_features, rngs=rngs)
+
+    def __call__(self, x: Float[Array, "... Din"], h: Float[Array, "... D"]) -> Float[Array, "... D"]:
+        gi_r, gi_z, gi_n = jnp.split(self.input_proj(x), 3, axis=-1)
+        gh_r, gh_z, gh_n = jnp.split(self.hidden_proj(h), 3, axis=-1)
+        r = jax.nn.sigmoid(gi_r + gh_r)
+        z = jax.nn.sigmoid(gi_z + gh_z)
+        n = jnp.tanh(gi_n + r * gh_n)
+        return (1.0 - z) * n + z * h
+
+
+class TransformerBlock(nnx.Module):
+    """The DrivoR layer (release `layers/transformer.py::TransformerBlock`), pre-norm:
+
+    x <- x + MHA_self(LN_a(x))                       (over the K modes)
+    x <- x + MHA_cross(LN_q(x), LN_kv(context))      (to scene or VLM tokens)
+    x <- x + fc2(GELU(fc1(LN_m(x))))                 (hidden width mlp_ratio * D)
+
+    LayerScale and DropPath are identities in the release's configs (`refiner_ls_values` 0),
+    so they are not modelled.
+    """
+
+    def __init__(self, d_model: int, num_heads: int, *, mlp_ratio: int = 4, rngs: nnx.Rngs):
+        self.self_attn_norm = layer_norm(d_model, rngs=rngs)
+        self.self_attn = MultiheadAttention(d_model, num_heads, rngs=rngs)
+        self.cross_attn_norm_q = layer_norm(d_model, rngs=rngs)
+        self.cross_attn_norm_kv = layer_norm(d_model, rngs=rngs)
+        self.cross_attn = MultiheadAttention(d_model, num_heads, rngs=rngs)
+        self.mlp_norm = layer_norm(d_model, rngs=rngs)
+        self.mlp = MLP(d_model, mlp_ratio * d_model, d_model, rngs=rngs)
+
+    def __call__(
+        self,
+        x: Float[Array, "B K D"],
+        context: Float[Array, "B N D"],
+        context_mask: Bool[Array, "B N"] | None = None,
+    ) -> Float[Array, "B K D"]:
+        x = x + self.self_attn(self.self_attn_norm(x))
+        x = x + self.cross_attn(
+            self.cross_attn_norm_q(x), self.cross_attn_norm_kv(context), mask=context_mask
+        )
+        return x + self.mlp(self.mlp_norm(x))
+
+
+def count_params(module: nnx.Module) -> int:
+    """Number of scalars in the module's `nnx.Param` variables (LoRA weights included)."""
+    state = nnx.state(module, nnx.Param)
+    return int(sum(x.size for x in jax.tree.leaves(state)))
+
+
+def time_indices(num: int) -> Int[Array, " N"]:
+    """0, 1, ..., num - 1 as int32 (step indices for the Chain's time embedding)."""
+    return jnp.arange(num, dtype=jnp.int32)

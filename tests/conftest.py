@@ -1,0 +1,42 @@
+"""Shared test helpers. Fixtures from the official code live in ../shared/fixtures."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import numpy as np
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _fixture_root() -> pathlib.Path:
+    """$CFJAX_FIXTURES, else ../shared/fixtures next to the checkout, else /work/shared."""
+    candidates = [os.environ.get("CFJAX_FIXTURES"), REPO.parent / "shared" / "fixtures"]
+    candidates.append("/work/shared/fixtures")
+    for c in candidates:
+        if c and pathlib.Path(c).is_dir():
+            return pathlib.Path(c)
+    return REPO.parent / "shared" / "fixtures"
+
+
+FIXTURES = _fixture_root()
+
+
+def load_fixture(relpath: str) -> dict[str, np.ndarray]:
+    """Load an official-code fixture; skip (with the path) when the folder is absent."""
+    path = FIXTURES / relpath
+    if not path.exists():
+        pytest.skip(f"fixture {path} not available")
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.fixture
+def x64():
+    """Run a test in float64 (parity and finite-difference checks)."""
+    import jax
+
+    with jax.enable_x64(True):
+        yield
