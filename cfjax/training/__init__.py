@@ -1,0 +1,1 @@
+"""Training infrastructure: mesh and sharding, optimiser, train state, checkpoints, loop."""
