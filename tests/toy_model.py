@@ -28,3 +28,49 @@ def toy_batch(step: int, batch_size: int = 16):
     rng = np.random.default_rng(step)
     x = rng.normal(size=(batch_size, 8)).astype(np.float32)
     return {"x": x, "y": np.tanh(x[:, :3] * 2.0).astype(np.float32)}
+
+
+class ToyData:
+    """Deterministic, checkpointable batches: the state is the next batch index."""
+
+    def __init__(self, batch_size: int = 16):
+        self.batch_size = batch_size
+        self.position = 0
+
+    def __next__(self):
+        batch = toy_batch(self.position, self.batch_size)
+        self.position += 1
+        return batch
+
+    def get_state(self) -> dict:
+        return {"position": self.position}
+
+    def set_state(self, state: dict) -> None:
+        self.position = int(state["position"])
+
+
+def toy_stage(total_steps: int = 30, checkpoint_every: int = 5, poison_step: int | None = None):
+    """A StageSpec of the toy model; `poison_step` makes that step's batch NaN."""
+    from cfjax.training.loop import StageSpec
+
+    class Data(ToyData):
+        def __next__(self):
+            batch = super().__next__()
+            if poison_step is not None and self.position == poison_step:
+                batch["y"] = batch["y"] * np.nan
+            return batch
+
+    return StageSpec(
+        name="toy",
+        make_model=lambda rngs: Toy(rngs),
+        trainable=nnx.Param,
+        loss_fn=toy_loss,
+        make_data=Data,
+        total_steps=total_steps,
+        global_batch=16,
+        base_lr=1e-2,
+        log_every=5,
+        checkpoint_every=checkpoint_every,
+        validate=lambda g, p, f: {"val_pdms": 0.5},
+        progress=False,
+    )

@@ -1,0 +1,189 @@
+"""One training stage, end to end: set up, resume, step, log, checkpoint, validate.
+
+The loop is model-agnostic: a `StageSpec` says how to build the model, which parameters
+train, the loss, where batches come from and how to validate. cfjax.training.chainflow
+builds the two ChainFlow-VLA stages from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import time
+from collections.abc import Callable, Iterator
+from typing import Any, Protocol
+
+import jax
+from flax import nnx
+from tqdm.auto import tqdm
+
+from cfjax.training import checkpoints as ck
+from cfjax.training import optim
+from cfjax.training import sharding as shd
+from cfjax.training import state as st
+
+
+class DataIterator(Protocol):
+    """A checkpointable iterator of host batches (grain's DatasetIterator is one)."""
+
+    def __next__(self) -> Any: ...
+
+    def get_state(self) -> dict: ...
+
+    def set_state(self, state: dict) -> None: ...
+
+
+@dataclasses.dataclass
+class StageSpec:
+    """What one stage trains.
+
+    make_model: rngs -> nnx.Module; trainable: an nnx filter for the trained parameters;
+    loss_fn(model, batch, key) -> (loss, terms); make_data() -> DataIterator over training
+    batches (per-process share of the global batch); validate(graphdef, params, frozen) ->
+    metrics dict (must contain "val_pdms" for best-checkpoint tracking); init_params rewrites
+    the fresh state (e.g. stage II from stage I).
+    """
+
+    name: str
+    make_model: Callable[[nnx.Rngs], nnx.Module]
+    trainable: Any
+    loss_fn: st.LossFn
+    make_data: Callable[[], DataIterator]
+    total_steps: int
+    global_batch: int
+    validate: Callable[[nnx.GraphDef, nnx.State, nnx.State], dict[str, float]] | None = None
+    init_params: Callable[[nnx.State, nnx.State], tuple[nnx.State, nnx.State]] | None = None
+    base_lr: float = 2e-4
+    weight_decay: float = 1e-4
+    warmup_fraction: float = 0.1
+    seed: int = 0
+    log_every: int = 20
+    checkpoint_every: int = 200
+    keep_checkpoints: int = 3
+    fsdp: int = 1
+    config: dict = dataclasses.field(default_factory=dict)
+    progress: bool = True
+
+
+@dataclasses.dataclass
+class StageResult:
+    graphdef: nnx.GraphDef
+    params: nnx.State
+    frozen: nnx.State
+    step: int
+    metrics: dict[str, float]
+    samples_per_second: float
+
+
+class MetricWriter:
+    """Metrics to `metrics.jsonl` and TensorBoard event files in the run folder."""
+
+    def __init__(self, folder: pathlib.Path):
+        from tensorboardX import SummaryWriter
+
+        folder.mkdir(parents=True, exist_ok=True)
+        self.jsonl = (folder / "metrics.jsonl").open("a")
+        self.tb = SummaryWriter(str(folder / "tensorboard"))
+
+    def write(self, step: int, metrics: dict[str, float]) -> None:
+        self.jsonl.write(json.dumps({"step": step, **metrics}) + "\n")
+        self.jsonl.flush()
+        for k, v in metrics.items():
+            self.tb.add_scalar(k, v, step)
+        self.tb.flush()
+
+    def close(self) -> None:
+        self.jsonl.close()
+        self.tb.close()
+
+
+def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
+    """Train one stage in `workdir`, resuming from its newest readable checkpoint.
+
+    The caller applies the --resume / --overwrite rules (`ck.prepare_run_folder`) first.
+    A finished stage (checkpoint at `total_steps`) returns at once with its parameters.
+    """
+    # --- Set up mesh, optimiser and state ---------------------------------------------
+    mesh = mesh or shd.make_mesh(spec.fsdp)
+    tx, schedule = optim.make_optimizer(
+        spec.total_steps,
+        spec.global_batch,
+        spec.base_lr,
+        spec.weight_decay,
+        spec.warmup_fraction,
+    )
+    graphdef, state, shardings = st.init_train_state(
+        spec.make_model, spec.trainable, tx, mesh, spec.seed, init_params=spec.init_params
+    )
+    train_step = st.make_train_step(graphdef, tx, spec.loss_fn, mesh, shardings)
+    data = spec.make_data()
+    rng = jax.random.key(spec.seed + 1)
+
+    # --- Load checkpoint --------------------------------------------------------------
+    ckpt = ck.Checkpointer(workdir / "checkpoints", keep=spec.keep_checkpoints)
+    restored = ckpt.restore_latest(state)
+    start = 0
+    if restored is not None:
+        state = jax.device_put(restored.train_state, shardings)
+        if restored.data_state:
+            data.set_state(restored.data_state)
+        start = restored.step
+    writer = MetricWriter(workdir)
+
+    def save(step: int, metrics: dict[str, float] | None = None) -> None:
+        params = nnx.merge_state(state.params, state.frozen)
+        ckpt.save(step, state, params, data.get_state(), spec.config, metrics)
+
+    # --- Update steps ------------------------------------------------------------------
+    bar = tqdm(
+        total=spec.total_steps,
+        initial=start,
+        desc=spec.name,
+        disable=not spec.progress,
+        dynamic_ncols=True,
+    )
+    t_last, n_last, rate = time.perf_counter(), start, 0.0
+    step = start
+    try:
+        for step in range(start + 1, spec.total_steps + 1):
+            batch = shd.shard_batch(next(data), mesh)
+            state, metrics = train_step(state, batch, rng)
+            # Only the scalar total crosses to the host every step; all terms on log steps
+            # or when the total is bad, so the error names the offending term.
+            loss_ok = math.isfinite(float(metrics["loss"]))
+            if not loss_ok or step % spec.log_every == 0 or step == spec.total_steps:
+                host = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                st.check_finite(host, step)
+                now = time.perf_counter()
+                rate = (step - n_last) * spec.global_batch / max(now - t_last, 1e-9)
+                t_last, n_last = now, step
+                host.update(lr=float(schedule(step - 1)), samples_per_second=rate)
+                writer.write(step, host)
+                bar.set_postfix(
+                    loss=f"{host['loss']:.3f}", lr=f"{host['lr']:.1e}", sps=f"{rate:.1f}"
+                )
+            bar.update(1)
+            if step % spec.checkpoint_every == 0 and step < spec.total_steps:
+                save(step)
+        # --- Validate and save the final step ----------------------------------------
+        final_metrics: dict[str, float] = {}
+        if spec.validate is not None:
+            final_metrics = spec.validate(graphdef, state.params, state.frozen)
+            writer.write(step, {f"final/{k}": v for k, v in final_metrics.items()})
+        if start < spec.total_steps or restored is None:
+            save(spec.total_steps, {ck.BEST_METRIC: final_metrics.get(ck.BEST_METRIC, 0.0)})
+    finally:
+        bar.close()
+        writer.close()
+        ckpt.close()
+    return StageResult(graphdef, state.params, state.frozen, step, final_metrics, rate)
+
+
+def batches_forever(make_epoch: Callable[[int], Iterator[Any]]) -> Iterator[Any]:
+    """Chain epochs of a finite iterator (epoch index passed for reseeding)."""
+    epoch = 0
+    while True:
+        yield from make_epoch(epoch)
+        epoch += 1

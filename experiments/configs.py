@@ -1,0 +1,183 @@
+"""Named run configs (frozen dataclasses) and their registry.
+
+Launch any of them with `python -m experiments.train <name> [--field.sub=value ...]`, e.g.
+
+    python -m experiments.train quickstart                       # CPU, synthetic world
+    python -m experiments.train quickstart --train.stage2-steps 50 --overwrite
+    python -m experiments.train table5_ddim12 --resume
+
+The ablations mirror the paper's tables on the synthetic world: Table 3 (components),
+Table 4 (residual vs trajectory space; 8 vs 12 DiT blocks), Table 5 (DDIM steps at
+evaluation). `paper` holds the paper's NAVSIM settings for 8 GPUs; it needs a real
+NAVSIM-derived data set in the cfjax schema (`--data.path`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from typing import Literal
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the scenes come from; a missing synthetic set is generated on first use."""
+
+    path: str = "data/synth"
+    synthetic: bool = True
+    train_scenes: int = 2000
+    test_scenes: int = 200
+    seed: int = 0
+    bev_size: int = 64
+    vlm_dim: int = 64
+    num_workers: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The ChainFlow-VLA model (see cfjax.models.chainflow for what each field sets)."""
+
+    preset: Literal["small", "paper"] = "small"
+    d_model: int | None = None
+    num_modes: int | None = None
+    dit_blocks: int | None = None
+    num_refiner_layers: int | None = None
+    use_flow: bool = True
+    # What the Flow cross-attends to: VLM hidden states (the paper) or the BEV scene tokens
+    # (Table 3's "Chain + DiT" row).
+    flow_context: Literal["vlm", "bev"] = "vlm"
+    flow_space: Literal["residual", "trajectory"] = "residual"
+    use_proposal_tokens: bool = False
+    lora_rank: int = 8
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    remat_dit: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Two stages (REFERENCE.md section 5); lr = base_lr * sqrt(global_batch / 64)."""
+
+    stage1_steps: int = 600
+    stage2_steps: int = 600
+    batch_size: int = 16
+    base_lr: float = 2e-4
+    weight_decay: float = 1e-4
+    warmup_fraction: float = 0.1
+    seed: int = 0
+    log_every: int = 20
+    checkpoint_every: int = 200
+    eval_every: int = 0  # 0: validate only at the end of each stage
+    keep_checkpoints: int = 3
+    fsdp: int = 1
+    online_pdm_targets: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    num_scenes: int = 200
+    ddim_steps: int = 4
+    batch_size: int = 16
+    num_pictures: int = 6
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    name: str = "quickstart"
+    description: str = ""
+    workdir: str = ""  # default: runs/<name>
+    data: DataConfig = DataConfig()
+    model: ModelConfig = ModelConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
+
+    @property
+    def run_dir(self) -> str:
+        return self.workdir or f"runs/{self.name}"
+
+
+def _quickstart() -> RunConfig:
+    return RunConfig(
+        name="quickstart",
+        description="CPU, synthetic world: stage I then stage II of the small model.",
+    )
+
+
+def _paper() -> RunConfig:
+    return RunConfig(
+        name="paper",
+        description="The paper's NAVSIM v1 settings (8 GPUs x batch 8, 25 + 40 epochs of "
+        "navtrain's 103,288 scenes); needs a NAVSIM-derived data set at --data.path.",
+        data=DataConfig(
+            path="data/navsim",
+            synthetic=False,
+            vlm_dim=1536,
+            train_scenes=103288,
+            test_scenes=12146,
+        ),
+        model=ModelConfig(preset="paper", lora_rank=32, compute_dtype="bfloat16"),
+        train=TrainConfig(
+            stage1_steps=25 * 103288 // 64,
+            stage2_steps=40 * 103288 // 64,
+            batch_size=64,
+            log_every=100,
+            checkpoint_every=2000,
+            eval_every=0,
+        ),
+        eval=EvalConfig(num_scenes=12146, ddim_steps=4, batch_size=64),
+    )
+
+
+def _ablation(name: str, description: str, **model) -> RunConfig:
+    base = _quickstart()
+    return dataclasses.replace(
+        base,
+        name=name,
+        description=description,
+        model=dataclasses.replace(base.model, **model),
+    )
+
+
+def _ddim(steps: int) -> RunConfig:
+    base = _quickstart()
+    return dataclasses.replace(
+        base,
+        name=f"table5_ddim{steps}",
+        description=f"Table 5: the quickstart model evaluated with {steps} DDIM steps.",
+        eval=dataclasses.replace(base.eval, ddim_steps=steps),
+    )
+
+
+def _registry() -> dict[str, RunConfig]:
+    configs = [
+        _quickstart(),
+        _paper(),
+        _ablation("table3_chain_only", "Table 3: Chain only (stage I, no Flow).", use_flow=False),
+        _ablation(
+            "table3_chain_dit_bev",
+            "Table 3: Chain + DiT conditioned on BEV scene tokens (no VLM).",
+            flow_context="bev",
+        ),
+        _ablation("table3_chain_dit_vlm", "Table 3: Chain + DiT + VLM (the full model)."),
+        _ablation("table4_residual", "Table 4a: the DiT denoises residuals (default)."),
+        _ablation(
+            "table4_trajectory",
+            "Table 4a: the DiT denoises trajectories instead of residuals.",
+            flow_space="trajectory",
+        ),
+        _ablation("table4_blocks8", "Table 4b: 8 DiT blocks.", dit_blocks=8),
+        _ablation("table4_blocks12", "Table 4b: 12 DiT blocks.", dit_blocks=12),
+        *[_ddim(n) for n in (2, 4, 8, 12, 16)],
+    ]
+    return {c.name: c for c in configs}
+
+
+REGISTRY: dict[str, RunConfig] = _registry()
+
+
+def get_config(name: str) -> RunConfig:
+    """The named config; an unknown name raises with the closest names."""
+    if name in REGISTRY:
+        return REGISTRY[name]
+    close = difflib.get_close_matches(name, REGISTRY, n=3, cutoff=0.5)
+    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+    raise KeyError(f"unknown config {name!r}.{hint} Known: {', '.join(sorted(REGISTRY))}")
