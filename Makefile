@@ -19,8 +19,8 @@ $(STAMP): $(PY) pyproject.toml
 install: $(STAMP)
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check cfjax experiments tests benchmarks
-	$(VENV)/bin/ruff format --check cfjax experiments tests benchmarks
+	$(VENV)/bin/ruff check cfjax experiments tests benchmarks notebooks
+	$(VENV)/bin/ruff format --check cfjax experiments tests benchmarks notebooks
 
 test: $(STAMP)
 	$(MAKE) lint
