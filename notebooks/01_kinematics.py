@@ -90,12 +90,9 @@ ax.set_ylabel("x [m]")
 ax.legend(fontsize=8)
 ax.set_title("same yaw rate, two plants")
 plt.show()
-print(
-    f"preset bicycle vs Chain, final gap: {float(jnp.linalg.norm(preset[-1, :2] - uni[-1, :2])):.2f} m"
-)
-print(
-    f"ramped bicycle vs Chain, final gap: {float(jnp.linalg.norm(ramped[-1, :2] - uni[-1, :2])):.2f} m"
-)
+for name, traj in (("preset", preset), ("ramped", ramped)):
+    gap = float(jnp.linalg.norm(traj[-1, :2] - uni[-1, :2]))
+    print(f"{name} bicycle vs Chain, final gap: {gap:.2f} m")
 
 # %% [markdown]
 # ## 3. The inverse: from poses back to controls
