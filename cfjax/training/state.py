@@ -36,6 +36,10 @@ class NonFiniteLossError(FloatingPointError):
     """Raised on the host when a train step returns a non-finite loss term."""
 
 
+def _strong(x):
+    return jax.lax.convert_element_type(x, jnp.result_type(x)) if hasattr(x, "dtype") else x
+
+
 def init_train_state(
     make_model: Callable[[nnx.Rngs], nnx.Module],
     trainable: Any,
@@ -61,6 +65,9 @@ def init_train_state(
         if init_params is not None:
             params, frozen = init_params(params, frozen)
         graphdef_box.append(graphdef)
+        # A weak-typed initial value (e.g. jnp.full(n, 1.0)) becomes strong after the first
+        # update, which would recompile the train step; make every leaf strong up front.
+        params, frozen = jax.tree.map(_strong, (params, frozen))
         return TrainState(jnp.zeros((), jnp.int32), params, frozen, tx.init(params))
 
     key = jax.random.key(seed)

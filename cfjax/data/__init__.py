@@ -1,0 +1,52 @@
+"""Scene storage and loading: versioned schema, shard files, grain pipeline.
+
+- schema: `FIELDS`, `SCHEMA_VERSION`, `validate_record` and the `DataError` family.
+- shards: `write_shard`, `ShardReader` (indexed records with per-field CRC32).
+- loader: `SceneSource`, `make_dataset`, `make_iterator`, `pad_scene`, `PadConfig`,
+  `batch_spec`, `to_pdm_scene`.
+"""
+
+from cfjax.data.loader import (
+    PadConfig,
+    SceneSource,
+    batch_spec,
+    make_dataset,
+    make_iterator,
+    pad_scene,
+    shard_paths,
+    to_pdm_scene,
+)
+from cfjax.data.schema import (
+    FIELDS,
+    SCHEMA_VERSION,
+    CorruptShardError,
+    DataError,
+    FieldShapeError,
+    MissingFieldError,
+    NonFiniteError,
+    SchemaVersionError,
+    validate_record,
+)
+from cfjax.data.shards import ShardReader, write_shard
+
+__all__ = [
+    "PadConfig",
+    "SceneSource",
+    "batch_spec",
+    "make_dataset",
+    "make_iterator",
+    "pad_scene",
+    "shard_paths",
+    "to_pdm_scene",
+    "FIELDS",
+    "SCHEMA_VERSION",
+    "CorruptShardError",
+    "DataError",
+    "FieldShapeError",
+    "MissingFieldError",
+    "NonFiniteError",
+    "SchemaVersionError",
+    "validate_record",
+    "ShardReader",
+    "write_shard",
+]

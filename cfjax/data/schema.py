@@ -1,0 +1,145 @@
+"""The versioned on-disk schema of a scene (synthetic world and NAVSIM-derived data alike).
+
+Every scene is a record of named arrays. Shapes use symbols for sizes that vary per scene
+(stored unpadded; padding happens at batch time, `cfjax.data.loader`) and integers for fixed
+sizes. All poses and coordinates are in the ego's rear-axle frame at t = 0 (x forward, y left,
+heading in rad). The full field table with units lives in docs/schema.md; `FIELDS` is the
+machine-readable copy the reader checks every record against.
+
+Symbols: P polygons, NV total polygon vertices, NL lanes, NLP total lane points, C centreline
+points, A agents, K reference candidates, L VLM tokens, D VLM width, CH BEV channels, NB packed
+BEV bytes per channel, NT caption bytes.
+
+Schema version history:
+    1  first version (agents over 51 steps at 0.1 s: 0 .. 5 s, since the PDM score's TTC looks
+       ahead up to 4.9 s).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import ml_dtypes
+import numpy as np
+
+SCHEMA_VERSION = 1
+SHARD_FORMAT = "cfjax-scene-shard"
+
+
+@dataclasses.dataclass(frozen=True)
+class Field:
+    name: str
+    dtype: str
+    shape: tuple  # ints are fixed sizes, strings are per-scene symbols
+    doc: str
+
+    @property
+    def np_dtype(self) -> np.dtype:
+        return np_dtype(self.dtype)
+
+
+def np_dtype(name: str) -> np.dtype:
+    """numpy dtype for a schema dtype name ('bfloat16' via ml_dtypes)."""
+    return np.dtype(ml_dtypes.bfloat16) if name == "bfloat16" else np.dtype(name)
+
+
+FIELDS: tuple[Field, ...] = (
+    Field("scene_id", "int64", (), "index of the scene in its split"),
+    Field("scene_type", "int8", (), "cfjax.world.scenes.SCENE_TYPES index"),
+    Field("command", "int8", (), "NAVSIM driving command: 0 left, 1 straight, 2 right, 3 unknown"),
+    Field("attempts", "int16", (), "layouts drawn until the expert passed its checks"),
+    Field("ego_status", "float32", (11,), "model input: pose 3, velocity 2, accel 2, command 4"),
+    Field("initial_state", "float32", (11,), "NAVSIM StateIndex ego state for the PDM score"),
+    Field("expert", "float32", (8, 3), "expert trajectory, 8 poses at 0.5 s"),
+    Field("expert_long", "float32", (8, 3), "10 expert poses (5 s) resampled to 8"),
+    Field("reference", "float32", (8, 3), "PDM-Closed-style reference, 8 poses at 0.5 s"),
+    Field("reference_candidates", "float32", ("K", 8, 3), "candidates the reference is from"),
+    Field("bev", "uint8", ("CH", "NB"), "binary BEV raster, np.packbits over H*W per channel"),
+    Field("polygon_vertices", "float32", ("NV", 2), "all polygon rings, concatenated [m]"),
+    Field("polygon_num_vertices", "int32", ("P",), "vertices of each ring"),
+    Field("polygon_layer", "int8", ("P",), "NAVSIM SemanticMapLayer of each polygon"),
+    Field("polygon_on_route", "bool", ("P",), "lane / connector of the route's roadblocks"),
+    Field("lane_points", "float32", ("NLP", 2), "lane centrelines (2 m spacing), concatenated"),
+    Field("lane_num_points", "int32", ("NL",), "points of each lane centreline"),
+    Field("centerline", "float32", ("C", 3), "route centreline (x, y, heading), 2 m spacing"),
+    Field("agent_box", "float32", ("A", 51, 5), "(x, y, heading, length, width), 0..5 s"),
+    Field("agent_velocity", "float32", ("A", 51, 2), "(vx, vy) in the ego frame [m/s]"),
+    Field("agent_present", "bool", ("A", 51), "the agent exists at that step"),
+    Field("agent_history_box", "float32", ("A", 4, 5), "boxes at t = -1.5, -1, -0.5, 0 s"),
+    Field("agent_history_present", "bool", ("A", 4), "history presence"),
+    Field("agent_type", "int8", ("A",), "NAVSIM TrackedObjectType"),
+    Field("agent_is_dynamic", "bool", ("A",), "a moving-object class (nuPlan Agent)"),
+    Field("agent_id", "int32", ("A",), "track id, unique within the scene"),
+    Field("traffic_light", "int8", (), "0 none, 1 green, 2 red (not in the BEV)"),
+    Field("closed_exit", "int8", (), "-1 none, else the closed exit's command (not in the BEV)"),
+    Field("construction", "bool", (), "a construction zone lowers the limit (not in the BEV)"),
+    Field("lead_braking", "bool", (), "the lead car's brake lights are on (not in the BEV)"),
+    Field("lane_change", "int8", (), "expert lane change: +1 left, -1 right, 0 none"),
+    Field("speed_limit", "float32", (), "lowest speed limit ahead [m/s]"),
+    Field("caption", "uint8", ("NT",), "UTF-8 caption of the scene's semantics"),
+    Field("vlm_hidden", "bfloat16", ("L", "D"), "VLM hidden states, unpadded, true length L"),
+)
+FIELD_BY_NAME = {f.name: f for f in FIELDS}
+
+
+class DataError(ValueError):
+    """A data problem; the message names the file, the scene and the field."""
+
+    def __init__(self, file: str, scene: str | int, field: str, why: str):
+        self.file, self.scene, self.field, self.why = str(file), scene, field, why
+        super().__init__(f"{self.file}: scene {scene}, field {field!r}: {why}")
+
+
+class CorruptShardError(DataError):
+    """Truncated file, bad magic, or a checksum that does not match."""
+
+
+class SchemaVersionError(DataError):
+    """The shard was written with another schema version."""
+
+
+class MissingFieldError(DataError):
+    """A field the schema requires is absent."""
+
+
+class NonFiniteError(DataError):
+    """A float field holds NaN or infinity."""
+
+
+class FieldShapeError(DataError):
+    """A field's dtype or shape does not match the schema."""
+
+
+def validate_record(record: dict, file: str = "<memory>", scene: str | int = "?") -> dict:
+    """Check one record against `FIELDS`; returns it. Raises the `DataError` subclasses."""
+    sizes: dict[str, int] = {}
+    for f in FIELDS:
+        if f.name not in record or record[f.name] is None:
+            raise MissingFieldError(file, scene, f.name, "required by schema "
+                                    f"v{SCHEMA_VERSION} but absent")  # fmt: skip
+        arr = np.asarray(record[f.name])
+        if arr.dtype != f.np_dtype:
+            raise FieldShapeError(file, scene, f.name, f"dtype {arr.dtype}, wanted {f.dtype}")
+        if arr.ndim != len(f.shape):
+            raise FieldShapeError(file, scene, f.name, f"shape {arr.shape}, wanted {f.shape}")
+        for size, spec in zip(arr.shape, f.shape):
+            if isinstance(spec, int):
+                ok = size == spec
+            else:
+                ok = sizes.setdefault(spec, size) == size
+            if not ok:
+                raise FieldShapeError(
+                    file, scene, f.name, f"shape {arr.shape}, wanted {f.shape} with {sizes}"
+                )
+        if arr.dtype.kind == "f" or f.dtype == "bfloat16":
+            finite = np.isfinite(arr.astype(np.float32))
+            if not finite.all():
+                bad = tuple(int(i) for i in np.argwhere(~finite)[0])
+                raise NonFiniteError(file, scene, f.name, f"non-finite value at index {bad}")
+    if int(np.sum(record["polygon_num_vertices"])) != sizes["NV"]:
+        raise FieldShapeError(file, scene, "polygon_num_vertices", "does not sum to the "
+                              f"{sizes['NV']} rows of polygon_vertices")  # fmt: skip
+    if int(np.sum(record["lane_num_points"])) != sizes["NLP"]:
+        raise FieldShapeError(file, scene, "lane_num_points", "does not sum to the "
+                              f"{sizes['NLP']} rows of lane_points")  # fmt: skip
+    return record

@@ -1,0 +1,693 @@
+"""The Flow: a residual DiT that denoises per-mode corrections to the Chain's proposals.
+
+Denoiser (official release; REFERENCE.md section 3), for one sample with timestep t, ego status
+e (11,), VLM hidden states H (L, H_vlm) with validity mask m (L,), and per mode k a noisy
+residual z_k (P, 3):
+
+    c      = TimeMLP(sinus(t)) + EgoMLP(e[3:11])                       condition (D,)
+    V      = Linear(H_vlm -> D)(H);   vbar = masked mean of V over L   VLM tokens (L, D), (D,)
+    x      = Linear(2D -> D)([ActionEnc(z_k, sinus(t)) + PosEmb ; vbar])  waypoint tokens (P, D)
+    block  x <- x + g1 SelfAttn(mod(x; s1, k1))
+             x <- x + g2 CrossAttn(mod(x; s2, k2), V)
+             x <- x + g3 FFN(mod(x; s3, k3)),    (s1,k1,g1,...,s3,k3,g3) = Linear(SiLU(c))
+    eps_k  = Linear(D -> 3)(mod(x; s, k)),      (s, k) = Linear(SiLU(c))
+
+with mod(x; s, k) = LN(x) (1 + k) + s (LN without affine parameters, eps 1e-6). Attention has
+no q/k/v bias, RMSNorm over head_dim on q and k (before RoPE), rotate-half RoPE over the
+waypoint positions on q and k in self-attention and on q only in cross-attention.
+With `use_proposal_tokens` (the paper; the release leaves it off), P proposal tokens join the
+sequence: self-attention and FFN run over all 2P tokens, cross-attention over the first P.
+
+Unlike the release, the VLM padding mask is honoured in the mean-pool and in cross-attention
+(`honour_vlm_mask`; off reproduces the release). The VLM keys and values depend only on the
+sample, so `encode_context` projects them once per sample and block; `denoise` reuses them for
+all K modes (vmapped) and all N denoising steps (scanned).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx, struct
+from jaxtyping import Array, Bool, Float, Int
+
+from cfjax import diffusion
+from cfjax.kinematics.datatypes import EGO_STATUS_DIM
+from cfjax.validation import ShapeChecker, check_fields
+
+EGO_FEATURE_START = 3  # the DiT's ego condition is ego_status[3:11] (velocity, accel, command)
+DIT_NORM_EPS = 1e-6  # DiT LayerNorms (no affine parameters) and q/k RMSNorms
+AFFINE_NORM_EPS = 1e-5  # every affine LayerNorm (torch default)
+_MASKED = -1e30  # logit of a padded VLM token: exp underflows to exactly 0 against any valid one
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowConfig:
+    """Flow (residual DiT) hyper-parameters; defaults are the paper / stage-2 release sizes.
+
+    Attributes:
+      d_model: token width D.
+      num_heads: attention heads (head_dim = D / heads, even for RoPE).
+      d_ffn: hidden width of the block FFN and of the ego MLP.
+      num_blocks: DiT blocks.
+      num_poses: P, waypoints per trajectory.
+      vlm_dim: H_vlm, width of the VLM hidden states.
+      use_proposal_tokens: condition on the AR proposals as extra tokens (paper) or not
+        (release default).
+      honour_vlm_mask: apply the VLM padding mask in pooling and cross-attention; False
+        reproduces the release, which averages and attends over padding too.
+      space: "residual" (default): the sample is a correction added to the proposal;
+        "trajectory" (Table 4a ablation): the sample is the trajectory itself.
+      delta_scale: the sample is scaled by this before decoding (1 in the release).
+      num_train_timesteps: T of the diffusion schedule (and flow-matching time buckets).
+    """
+
+    d_model: int = 256
+    num_heads: int = 8
+    d_ffn: int = 1024
+    num_blocks: int = 12
+    num_poses: int = 8
+    vlm_dim: int = 1536
+    use_proposal_tokens: bool = False
+    honour_vlm_mask: bool = True
+    space: Literal["residual", "trajectory"] = "residual"
+    delta_scale: float = 1.0
+    num_train_timesteps: int = diffusion.NUM_TRAIN_TIMESTEPS
+
+    def __post_init__(self):
+        if self.d_model % self.num_heads:
+            raise ValueError(f"d_model {self.d_model} not divisible by heads {self.num_heads}")
+        if self.head_dim % 2:
+            raise ValueError(f"head_dim {self.head_dim} must be even for rotate-half RoPE")
+        if self.d_model % 2:
+            raise ValueError(f"d_model {self.d_model} must be even for the sinusoid")
+        if self.space not in ("residual", "trajectory"):
+            raise ValueError(f"space must be 'residual' or 'trajectory', got {self.space!r}")
+        for name in ("d_ffn", "num_blocks", "num_poses", "vlm_dim"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"FlowConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def head_dim(self) -> int:
+        return self.d_model // self.num_heads
+
+    @classmethod
+    def from_official(cls, cfg: Mapping[str, Any], **overrides) -> FlowConfig:
+        """From the release's config namespace (e.g. a fixture's `meta/config_json`).
+
+        The release ignores the VLM mask, so `honour_vlm_mask` defaults to False here.
+        """
+        kwargs = dict(
+            d_model=cfg["tf_d_model"],
+            num_heads=cfg["diffusion_num_heads"],
+            d_ffn=cfg["diffusion_d_ffn"],
+            num_blocks=cfg["diffusion_num_layers"],
+            num_poses=cfg["num_poses"],
+            vlm_dim=cfg["diffusion_vlm_hidden_dim"],
+            use_proposal_tokens=bool(cfg.get("diffusion_use_ar_proposal_tokens", False)),
+            honour_vlm_mask=False,
+            delta_scale=float(cfg.get("diffusion_delta_scale", 1.0)),
+            num_train_timesteps=int(cfg.get("ddim_num_train_timesteps", 1000)),
+        )
+        if cfg.get("diffusion_ego_status_dim", EGO_STATUS_DIM - EGO_FEATURE_START) != 8:
+            raise ValueError("only the 8-d ego condition (ego_status[3:11]) is supported")
+        kwargs.update(overrides)
+        return cls(**kwargs)
+
+
+# ----------------------------------------------------------------------------- embeddings
+
+
+def timestep_sinusoid(t: Int[Array, "..."], dim: int, max_period: float = 10000.0) -> Array:
+    """sinus(t) = [sin(t f_0 .. t f_{h-1}), cos(t f_0 ..)], f_i = exp(-ln(max_period) i / h).
+
+    h = dim / 2; sines first, then cosines. t is the integer timestep; t f is formed in float32
+    as the release does. Shape (..., dim).
+    """
+    half = dim // 2
+    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+    angle = jnp.asarray(t).astype(jnp.float32)[..., None] * freqs
+    return jnp.concatenate([jnp.sin(angle), jnp.cos(angle)], axis=-1)
+
+
+def rope_inv_freq(head_dim: int, base: float = 10000.0) -> Float[Array, " half"]:
+    """RoPE inverse frequencies base^(-2i / head_dim), i = 0 .. head_dim/2 - 1 (float32)."""
+    exponent = jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim
+    return 1.0 / (base**exponent)
+
+
+def rope_tables(num_positions: int, head_dim: int) -> tuple[Array, Array]:
+    """cos / sin tables (N, head_dim) for positions 0..N-1, frequencies repeated [f ; f]."""
+    angle = jnp.arange(num_positions, dtype=jnp.float32)[:, None] * rope_inv_freq(head_dim)
+    angle = jnp.concatenate([angle, angle], axis=-1)
+    return jnp.cos(angle), jnp.sin(angle)
+
+
+def apply_rope(x: Float[Array, "H N hd"], cos: Array, sin: Array) -> Float[Array, "H N hd"]:
+    """Rotate-half (GPT-NeoX) RoPE: x cos + rotate_half(x) sin, rotate_half([a, b]) = [-b, a]."""
+    a, b = jnp.split(x, 2, axis=-1)
+    return x * cos + jnp.concatenate([-b, a], axis=-1) * sin
+
+
+def _layer_norm(x: Array, eps: float = DIT_NORM_EPS) -> Array:
+    """LayerNorm without affine parameters over the last axis."""
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
+    return (x - mean) * jax.lax.rsqrt(var + eps)
+
+
+def _modulate(x: Array, shift: Array, scale: Array) -> Array:
+    """adaLN modulation LN(x) (1 + scale) + shift."""
+    return _layer_norm(x) * (1.0 + scale) + shift
+
+
+def _gelu(x: Array) -> Array:
+    return jax.nn.gelu(x, approximate=False)  # torch.nn.GELU is exact (erf)
+
+
+def _affine_norm(features: int, rngs: nnx.Rngs) -> nnx.LayerNorm:
+    return nnx.LayerNorm(features, epsilon=AFFINE_NORM_EPS, use_fast_variance=False, rngs=rngs)
+
+
+_zeros = nnx.initializers.zeros_init()
+_embed_init = nnx.initializers.normal(0.02)
+
+
+# ----------------------------------------------------------------------------- modules
+
+
+class HeadRMSNorm(nnx.Module):
+    """RMSNorm over head_dim with one learned scale shared by all heads, in >= float32."""
+
+    def __init__(self, head_dim: int):
+        self.scale = nnx.Param(jnp.ones((head_dim,), jnp.float32))
+
+    def __call__(self, x: Float[Array, "... hd"]) -> Float[Array, "... hd"]:
+        x32 = x.astype(jnp.promote_types(x.dtype, jnp.float32))
+        normed = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), -1, keepdims=True) + DIT_NORM_EPS)
+        return (normed * self.scale[...]).astype(x.dtype)
+
+
+class DiTAttention(nnx.Module):
+    """Multi-head attention of a DiT block: no q/k/v bias, q/k RMSNorm, rotate-half RoPE.
+
+    Works on one sequence (no batch axis); the Flow vmaps it over modes and samples.
+    """
+
+    def __init__(self, d_model: int, num_heads: int, *, rngs: nnx.Rngs):
+        self.num_heads = num_heads
+        self.head_dim = d_model // num_heads
+        self.to_q = nnx.Linear(d_model, d_model, use_bias=False, rngs=rngs)
+        self.to_k = nnx.Linear(d_model, d_model, use_bias=False, rngs=rngs)
+        self.to_v = nnx.Linear(d_model, d_model, use_bias=False, rngs=rngs)
+        self.q_norm = HeadRMSNorm(self.head_dim)
+        self.k_norm = HeadRMSNorm(self.head_dim)
+        self.to_out = nnx.Linear(d_model, d_model, rngs=rngs)
+
+    def _heads(self, x: Float[Array, "N D"]) -> Float[Array, "H N hd"]:
+        # head h takes the contiguous features h*hd .. (h+1)*hd - 1
+        return x.reshape(x.shape[0], self.num_heads, self.head_dim).transpose(1, 0, 2)
+
+    def project_kv(
+        self, context: Float[Array, "L D"]
+    ) -> tuple[Float[Array, "H L hd"], Float[Array, "H L hd"]]:
+        """Keys (RMS-normed, not rotated) and values of a context sequence."""
+        return self.k_norm(self._heads(self.to_k(context))), self._heads(self.to_v(context))
+
+    def __call__(
+        self,
+        x: Float[Array, "N D"],
+        keys: Float[Array, "H L hd"] | None = None,
+        values: Float[Array, "H L hd"] | None = None,
+        mask: Bool[Array, " L"] | None = None,
+    ) -> Float[Array, "N D"]:
+        """Self-attention over x (keys None: q and k rotated) or cross-attention to given
+        projected keys/values (only q rotated). `mask` marks valid keys."""
+        n = x.shape[0]
+        cos, sin = rope_tables(n, self.head_dim)
+        q = apply_rope(self.q_norm(self._heads(self.to_q(x))), cos, sin)
+        if keys is None:
+            keys, values = self.project_kv(x)
+            keys = apply_rope(keys, cos, sin)
+        logits = jnp.einsum("hnd,hld->hnl", q, keys) / math.sqrt(self.head_dim)
+        if mask is not None:
+            logits = jnp.where(mask, logits, jnp.asarray(_MASKED, logits.dtype))
+        weights = jax.nn.softmax(logits, axis=-1)
+        out = jnp.einsum("hnl,hld->hnd", weights, values)
+        if mask is not None:
+            out = out * jnp.any(mask).astype(out.dtype)  # no valid token: no contribution
+        return self.to_out(out.transpose(1, 0, 2).reshape(n, -1))
+
+
+class DiTBlock(nnx.Module):
+    """adaLN-Zero block: gated self-attention, cross-attention (first P tokens), FFN."""
+
+    NUM_MODULATIONS = 9  # (shift, scale, gate) x (self, cross, ffn)
+
+    def __init__(self, d_model: int, num_heads: int, d_ffn: int, *, rngs: nnx.Rngs):
+        self.adaln = nnx.Linear(
+            d_model, self.NUM_MODULATIONS * d_model, kernel_init=_zeros, rngs=rngs
+        )
+        self.self_attn = DiTAttention(d_model, num_heads, rngs=rngs)
+        self.cross_attn = DiTAttention(d_model, num_heads, rngs=rngs)
+        self.ffn_in = nnx.Linear(d_model, d_ffn, rngs=rngs)
+        self.ffn_out = nnx.Linear(d_ffn, d_model, rngs=rngs)
+
+    def modulation(self, cond: Float[Array, " D"]) -> Float[Array, "9 D"]:
+        """Rows shift1, scale1, gate1, shift2, scale2, gate2, shift3, scale3, gate3."""
+        return self.adaln(jax.nn.silu(cond)).reshape(self.NUM_MODULATIONS, -1)
+
+    def __call__(
+        self,
+        x: Float[Array, "N D"],
+        mod: Float[Array, "9 D"],
+        keys: Float[Array, "H L hd"],
+        values: Float[Array, "H L hd"],
+        mask: Bool[Array, " L"] | None,
+        num_queries: int,
+    ) -> Float[Array, "N D"]:
+        """One block on N tokens; cross-attention updates only the first `num_queries`."""
+        x = x + mod[2] * self.self_attn(_modulate(x, mod[0], mod[1]))
+        head = x[:num_queries]
+        head = head + mod[5] * self.cross_attn(_modulate(head, mod[3], mod[4]), keys, values, mask)
+        x = jnp.concatenate([head, x[num_queries:]], axis=0)
+        return x + mod[8] * self.ffn_out(_gelu(self.ffn_in(_modulate(x, mod[6], mod[7]))))
+
+
+class ProposalEncoder(nnx.Module):
+    """Proposal tokens p = LN_out(u + MLP(u)), u = Linear(3 -> D)(proposal) + waypoint_embed."""
+
+    def __init__(self, d_model: int, num_poses: int, *, rngs: nnx.Rngs):
+        self.waypoint_embed = nnx.Param(_embed_init(rngs.params(), (num_poses, d_model)))
+        self.proj = nnx.Linear(3, d_model, rngs=rngs)
+        self.mlp_norm = _affine_norm(d_model, rngs)
+        self.mlp_in = nnx.Linear(d_model, 4 * d_model, rngs=rngs)
+        self.mlp_out = nnx.Linear(4 * d_model, d_model, rngs=rngs)
+        self.out_norm = _affine_norm(d_model, rngs)
+
+    def __call__(self, proposal: Float[Array, "P 3"]) -> Float[Array, "P D"]:
+        u = self.proj(proposal) + self.waypoint_embed[: proposal.shape[0]]
+        return self.out_norm(u + self.mlp_out(jax.nn.silu(self.mlp_in(self.mlp_norm(u)))))
+
+
+@struct.dataclass
+class FlowContext:
+    """The VLM context of a batch, projected once and shared by all modes and steps.
+
+    Attributes:
+      keys: per block, cross-attention keys (B, H, L, hd), RMS-normed (keys are not rotated).
+      values: per block, cross-attention values (B, H, L, hd).
+      pooled: (B, D) mean of the projected VLM tokens over the valid ones.
+      mask: (B, L) True for a valid VLM token (all True when the mask is not honoured).
+    """
+
+    keys: tuple[Float[Array, "B H L hd"], ...]
+    values: tuple[Float[Array, "B H L hd"], ...]
+    pooled: Float[Array, "B D"]
+    mask: Bool[Array, "B L"]
+
+    def validate(self) -> FlowContext:
+        checker = ShapeChecker("FlowContext")
+        checker.check("pooled", self.pooled, "B D")
+        checker.check("mask", self.mask, "B L")
+        if len(self.keys) != len(self.values) or not self.keys:
+            raise ValueError(
+                f"FlowContext.keys / values: got {len(self.keys)} / {len(self.values)} blocks, "
+                "wanted the same number >= 1"
+            )
+        for i, (k, v) in enumerate(zip(self.keys, self.values)):
+            checker.check(f"keys[{i}]", k, "B H L hd")
+            checker.check(f"values[{i}]", v, "B H L hd")
+        return self
+
+
+@struct.dataclass
+class FlowTrainOutput:
+    """One training forward of the Flow (all (B, K, P, 3) but `timesteps`)."""
+
+    eps_pred: Float[Array, "B K P 3"]
+    eps_target: Float[Array, "B K P 3"]
+    noisy_sample: Float[Array, "B K P 3"]
+    x0_pred: Float[Array, "B K P 3"]
+    decoded: Float[Array, "B K P 3"]
+    timesteps: Int[Array, " B"]
+
+    def validate(self) -> FlowTrainOutput:
+        specs = {n: "B K P 3" for n in ("eps_pred", "eps_target", "noisy_sample", "x0_pred")}
+        check_fields(self, {**specs, "decoded": "B K P 3", "timesteps": "B"})
+        return self
+
+
+class Flow(nnx.Module):
+    """The residual DiT denoiser. Use functionally: `nnx.split` it, jit a function that
+    `nnx.merge`s it and calls `encode_context` once, then `denoise` / `sample`."""
+
+    def __init__(self, config: FlowConfig, *, rngs: nnx.Rngs):
+        cfg = self.config = config
+        d = cfg.d_model
+        self.time_fc1 = nnx.Linear(d, 4 * d, rngs=rngs)
+        self.time_fc2 = nnx.Linear(4 * d, d, rngs=rngs)
+        self.ego_fc1 = nnx.Linear(EGO_STATUS_DIM - EGO_FEATURE_START, cfg.d_ffn, rngs=rngs)
+        self.ego_norm = _affine_norm(cfg.d_ffn, rngs)
+        self.ego_fc2 = nnx.Linear(cfg.d_ffn, d, rngs=rngs)
+        self.vlm_proj = nnx.Linear(cfg.vlm_dim, d, rngs=rngs)
+        self.action_proj = nnx.Linear(3, d, rngs=rngs)
+        self.action_fc1 = nnx.Linear(2 * d, d, rngs=rngs)
+        self.action_fc2 = nnx.Linear(d, d, rngs=rngs)
+        self.position_embedding = nnx.Param(_embed_init(rngs.params(), (cfg.num_poses, d)))
+        self.fusion = nnx.Linear(2 * d, d, rngs=rngs)
+        self.blocks = nnx.List(
+            [DiTBlock(d, cfg.num_heads, cfg.d_ffn, rngs=rngs) for _ in range(cfg.num_blocks)]
+        )
+        self.final_adaln = nnx.Linear(d, 2 * d, kernel_init=_zeros, rngs=rngs)
+        self.output = nnx.Linear(d, 3, kernel_init=_zeros, rngs=rngs)
+        if cfg.use_proposal_tokens:
+            self.proposal_encoder = ProposalEncoder(d, cfg.num_poses, rngs=rngs)
+            self.token_type_embed = nnx.Param(_embed_init(rngs.params(), (2, d)))
+
+    # -- per-sample pieces ----------------------------------------------------------------
+
+    def condition(
+        self, t: Int[Array, " B"], ego_status: Float[Array, "B 11"]
+    ) -> Float[Array, "B D"]:
+        """c = TimeMLP(sinus(t)) + EgoMLP(ego_status[3:11]); EgoMLP is fc1, GELU, LN, fc2."""
+        _check_last(ego_status, EGO_STATUS_DIM, "ego_status")
+        sin_t = timestep_sinusoid(t, self.config.d_model)
+        time_c = self.time_fc2(_gelu(self.time_fc1(sin_t)))
+        ego = ego_status[..., EGO_FEATURE_START:]
+        return time_c + self.ego_fc2(self.ego_norm(_gelu(self.ego_fc1(ego))))
+
+    def encode_context(
+        self,
+        vlm_hidden: Float[Array, "B L H_vlm"],
+        vlm_mask: Bool[Array, "B L"] | None = None,
+    ) -> FlowContext:
+        """Project the VLM hidden states once: pooled token and per-block keys / values.
+
+        `vlm_mask` (True = valid) is ignored when `honour_vlm_mask` is False (release).
+        """
+        _check_last(vlm_hidden, self.config.vlm_dim, "vlm_hidden")
+        if vlm_hidden.ndim != 3:
+            raise ValueError(f"vlm_hidden: got shape {vlm_hidden.shape}, wanted (B, L, H_vlm)")
+        b, length = vlm_hidden.shape[:2]
+        if vlm_mask is None or not self.config.honour_vlm_mask:
+            mask = jnp.ones((b, length), bool)
+        else:
+            if vlm_mask.shape != (b, length):
+                raise ValueError(f"vlm_mask: got shape {vlm_mask.shape}, wanted {(b, length)}")
+            mask = vlm_mask.astype(bool)
+        tokens = self.vlm_proj(jax.lax.stop_gradient(vlm_hidden))
+        weight = mask.astype(tokens.dtype)[..., None]
+        pooled = jnp.sum(tokens * weight, 1) / jnp.maximum(jnp.sum(weight, 1), 1.0)
+        kv = [jax.vmap(blk.cross_attn.project_kv)(tokens) for blk in self.blocks]
+        return FlowContext(
+            keys=tuple(k for k, _ in kv), values=tuple(v for _, v in kv), pooled=pooled, mask=mask
+        )
+
+    # -- the denoiser ---------------------------------------------------------------------
+
+    def denoise(
+        self,
+        noisy: Float[Array, "B K P 3"],
+        t: Int[Array, " B"],
+        ego_status: Float[Array, "B 11"],
+        context: FlowContext,
+        proposals: Float[Array, "B K P 3"] | None = None,
+    ) -> Float[Array, "B K P 3"]:
+        """eps_hat (or the velocity, for flow matching) for every mode of every sample.
+
+        Vmapped over samples (condition, modulations, context computed once per sample) and
+        over modes (the K modes share them). `proposals` is needed iff `use_proposal_tokens`.
+        """
+        cfg = self.config
+        _check_last(noisy, 3, "noisy")
+        if noisy.ndim != 4 or noisy.shape[2] != cfg.num_poses:
+            raise ValueError(f"noisy: got shape {noisy.shape}, wanted (B, K, {cfg.num_poses}, 3)")
+        if cfg.use_proposal_tokens:
+            if proposals is None or proposals.shape != noisy.shape:
+                got = None if proposals is None else proposals.shape
+                raise ValueError(f"proposals: got {got}, wanted {noisy.shape} (proposal tokens)")
+            proposals = jax.lax.stop_gradient(proposals)
+        else:
+            proposals = None
+        mask = context.mask if cfg.honour_vlm_mask else None
+        num_poses = cfg.num_poses
+
+        def per_sample(z_b, t_b, ego_b, ctx_b, mask_b, prop_b):
+            cond = self.condition(t_b, ego_b)
+            mods = [blk.modulation(cond) for blk in self.blocks]
+            shift, scale = jnp.split(self.final_adaln(jax.nn.silu(cond)), 2)
+            sin_t = timestep_sinusoid(t_b, cfg.d_model)
+
+            def per_mode(z_k, prop_k):
+                action = self.action_proj(z_k)
+                joint = jnp.concatenate([action, jnp.broadcast_to(sin_t, action.shape)], -1)
+                tok = self.action_fc2(jax.nn.silu(self.action_fc1(joint)))
+                tok = tok + self.position_embedding[:num_poses]
+                pooled = jnp.broadcast_to(ctx_b.pooled, tok.shape)
+                x = self.fusion(jnp.concatenate([tok, pooled], -1))
+                if prop_k is not None:
+                    types = self.token_type_embed[...]
+                    p_tok = self.proposal_encoder(prop_k) + self.position_embedding[:num_poses]
+                    x = jnp.concatenate([x + types[0], p_tok + types[1]], axis=0)
+                for blk, mod, k, v in zip(self.blocks, mods, ctx_b.keys, ctx_b.values):
+                    x = blk(x, mod, k, v, mask_b, num_poses)
+                return self.output(_modulate(x[:num_poses], shift, scale))
+
+            return jax.vmap(per_mode)(z_b, prop_b)
+
+        return jax.vmap(per_sample)(noisy, t, ego_status, context, mask, proposals)
+
+    def __call__(
+        self,
+        noisy: Float[Array, "B K P 3"],
+        t: Int[Array, " B"],
+        ego_status: Float[Array, "B 11"],
+        vlm_hidden: Float[Array, "B L H_vlm"],
+        vlm_mask: Bool[Array, "B L"] | None = None,
+        proposals: Float[Array, "B K P 3"] | None = None,
+    ) -> Float[Array, "B K P 3"]:
+        """One denoiser call with its own context projection (`encode_context` + `denoise`)."""
+        return self.denoise(
+            noisy, t, ego_status, self.encode_context(vlm_hidden, vlm_mask), proposals
+        )
+
+    # -- residual / trajectory space --------------------------------------------------------
+
+    def target(
+        self, gt: Float[Array, "B P 3"], proposals: Float[Array, "B K P 3"]
+    ) -> Float[Array, "B K P 3"]:
+        """Clean sample y0: (gt - sg(proposal)) / scale (residual) or gt / scale (trajectory)."""
+        gt = jnp.broadcast_to(gt[:, None], proposals.shape)
+        if self.config.space == "residual":
+            gt = gt - jax.lax.stop_gradient(proposals)
+        return gt / self.config.delta_scale
+
+    def decode(
+        self, sample: Float[Array, "B K P 3"], proposals: Float[Array, "B K P 3"]
+    ) -> Float[Array, "B K P 3"]:
+        """Trajectory from a sample: sg(proposal) + scale x (residual) or scale x (trajectory)."""
+        out = sample * self.config.delta_scale
+        if self.config.space == "residual":
+            out = out + jax.lax.stop_gradient(proposals)
+        return out
+
+    # -- sampling and training --------------------------------------------------------------
+
+    def sample(
+        self,
+        proposals: Float[Array, "B K P 3"],
+        ego_status: Float[Array, "B 11"],
+        context: FlowContext,
+        noise: Float[Array, "B K P 3"],
+        num_steps: int | Int[Array, ""],
+        schedule: diffusion.DiffusionSchedule | None = None,
+        *,
+        max_steps: int | None = None,
+        method: Literal["ddim", "flow_matching"] = "ddim",
+    ) -> Float[Array, "B K P 3"]:
+        """Refined trajectories: sample from `noise` with N steps, then `decode`.
+
+        `method` "ddim" (eta 0, leading spacing; `max_steps` allows a traced N, see
+        `diffusion.ddim_sample`) or "flow_matching" (Euler, static N, velocity prediction).
+        """
+        batch = noise.shape[0]
+
+        def eps_fn(x, t):
+            return self.denoise(x, jnp.broadcast_to(t, (batch,)), ego_status, context, proposals)
+
+        if method == "ddim":
+            if schedule is None:
+                schedule = diffusion.scaled_linear_schedule(self.config.num_train_timesteps)
+            x0 = diffusion.ddim_sample(eps_fn, noise, schedule, num_steps, max_steps=max_steps)
+        elif method == "flow_matching":
+            x0 = diffusion.flow_matching_sample(
+                eps_fn, noise, num_steps, self.config.num_train_timesteps
+            )
+        else:
+            raise ValueError(f"method must be 'ddim' or 'flow_matching', got {method!r}")
+        return self.decode(x0, proposals)
+
+    def train_forward(
+        self,
+        gt: Float[Array, "B P 3"],
+        proposals: Float[Array, "B K P 3"],
+        ego_status: Float[Array, "B 11"],
+        context: FlowContext,
+        noise: Float[Array, "B K P 3"],
+        t: Int[Array, " B"],
+        schedule: diffusion.DiffusionSchedule,
+    ) -> FlowTrainOutput:
+        """Noise the target at t (one per sample), predict eps, and decode the x0 estimate.
+
+        Draw `t` with `diffusion.sample_timesteps` and `noise` as independent N(0, I) per mode.
+        """
+        y0 = self.target(gt, proposals)
+        z_t = diffusion.add_noise(schedule, y0, noise, t)
+        eps_hat = self.denoise(z_t, t, ego_status, context, proposals)
+        x0_hat = diffusion.predict_x0(schedule, z_t, eps_hat, t)
+        return FlowTrainOutput(
+            eps_pred=eps_hat,
+            eps_target=noise,
+            noisy_sample=z_t,
+            x0_pred=x0_hat,
+            decoded=self.decode(x0_hat, proposals),
+            timesteps=t,
+        )
+
+
+def _check_last(x: Array, size: int, name: str) -> None:
+    if x.shape[-1] != size:
+        raise ValueError(f"{name}: got shape {x.shape}, wanted last dimension {size}")
+
+
+def count_params(module: nnx.Module) -> int:
+    """Number of trainable parameters (nnx.Param entries)."""
+    return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(nnx.state(module, nnx.Param)))
+
+
+# ----------------------------------------------------------------------------- torch weights
+
+_INV_FREQ = "rotary_embedder.inv_freq"
+
+
+def _official_names(config: FlowConfig) -> dict[str, tuple[tuple, str]]:
+    """torch state_dict name -> (attribute path in `Flow`, kind).
+
+    kind: "linear_w" (torch (out, in) -> kernel (in, out)), "copy", "norm_w" (LayerNorm scale).
+    """
+    names: dict[str, tuple[tuple, str]] = {}
+
+    def linear(torch_name, path, bias=True):
+        names[f"{torch_name}.weight"] = (path + ("kernel",), "linear_w")
+        if bias:
+            names[f"{torch_name}.bias"] = (path + ("bias",), "copy")
+
+    def norm(torch_name, path):
+        names[f"{torch_name}.weight"] = (path + ("scale",), "copy")
+        names[f"{torch_name}.bias"] = (path + ("bias",), "copy")
+
+    linear("action_encoder.action_proj", ("action_proj",))
+    linear("action_encoder.fc1", ("action_fc1",))
+    linear("action_encoder.fc2", ("action_fc2",))
+    linear("traj_output_proj", ("output",))
+    linear("vlm_feature_encoder", ("vlm_proj",))
+    linear("init_fusion_projector", ("fusion",))
+    linear("time_embed.1", ("time_fc1",))
+    linear("time_embed.3", ("time_fc2",))
+    linear("ego_status_encoder.fc1", ("ego_fc1",))
+    norm("ego_status_encoder.norm", ("ego_norm",))
+    linear("ego_status_encoder.fc2", ("ego_fc2",))
+    names["position_embedding.weight"] = (("position_embedding",), "copy")
+    for i in range(config.num_blocks):
+        blk = ("blocks", i)
+        linear(f"blocks.{i}.adaLN_modulation.1", blk + ("adaln",))
+        for attn in ("self_attn", "cross_attn"):
+            for proj in ("to_q", "to_k", "to_v"):
+                linear(f"blocks.{i}.{attn}.{proj}", blk + (attn, proj), bias=False)
+            for qk in ("q_norm", "k_norm"):
+                names[f"blocks.{i}.{attn}.{qk}.weight"] = (blk + (attn, qk, "scale"), "copy")
+            linear(f"blocks.{i}.{attn}.to_out.0", blk + (attn, "to_out"))
+        linear(f"blocks.{i}.ffn.0", blk + ("ffn_in",))
+        linear(f"blocks.{i}.ffn.2", blk + ("ffn_out",))
+    linear("final_adaLN.1", ("final_adaln",))
+    if config.use_proposal_tokens:
+        names["ar_proposal_token_type_embed"] = (("token_type_embed",), "copy")
+        enc = ("proposal_encoder",)
+        names["ar_proposal_encoder.waypoint_embed"] = (enc + ("waypoint_embed",), "waypoint")
+        linear("ar_proposal_encoder.proposal_proj", enc + ("proj",))
+        norm("ar_proposal_encoder.mlp.0", enc + ("mlp_norm",))
+        linear("ar_proposal_encoder.mlp.1", enc + ("mlp_in",))
+        linear("ar_proposal_encoder.mlp.3", enc + ("mlp_out",))
+        norm("ar_proposal_encoder.out_norm", enc + ("out_norm",))
+    return names
+
+
+def _variable(module: nnx.Module, path: tuple) -> nnx.Variable:
+    node: Any = module
+    for part in path:
+        node = node[part] if isinstance(part, int) else getattr(node, part)
+    return node
+
+
+def flow_from_state_dict(
+    state_dict: Mapping[str, Any],
+    config: FlowConfig,
+    *,
+    prefix: str = "",
+    strict: bool = True,
+) -> Flow:
+    """A `Flow` holding the official `DiffusionTrajectoryDecoder` weights.
+
+    Args:
+      state_dict: torch names -> arrays (NumPy or torch tensors converted with `.numpy()`),
+        e.g. a fixture's `param/` entries or a checkpoint's
+        `..._chainflow_vla_model.trajectory_decoder.diffusion_decoder.` entries.
+      config: must match the checkpoint (`FlowConfig.from_official` builds it from the
+        release's config). Shapes are checked name by name.
+      prefix: stripped from every name; names without it are ignored.
+      strict: raise on names the Flow does not use (besides the RoPE buffer) and on
+        missing ones.
+    """
+    entries = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
+    flow = nnx.eval_shape(lambda: Flow(config, rngs=nnx.Rngs(0)))  # no init work: all replaced
+    names = _official_names(config)
+    missing = sorted(set(names) - set(entries))
+    unexpected = sorted(set(entries) - set(names) - {_INV_FREQ})
+    if missing or (strict and unexpected):
+        raise ValueError(
+            f"flow_from_state_dict: missing {missing[:8]}{'...' if len(missing) > 8 else ''}, "
+            f"unexpected {unexpected[:8]}{'...' if len(unexpected) > 8 else ''}"
+        )
+    if _INV_FREQ in entries:
+        got = np.asarray(entries[_INV_FREQ], np.float32)
+        want = np.asarray(rope_inv_freq(config.head_dim))
+        if got.shape != want.shape or not np.allclose(got, want, rtol=1e-6):
+            raise ValueError(f"{_INV_FREQ}: checkpoint RoPE frequencies differ from 10000^(-2i/hd)")
+    for name, (path, kind) in names.items():
+        value = np.asarray(entries[name], np.float32)
+        if kind == "linear_w":
+            value = value.T
+        elif kind == "waypoint":
+            value = value.reshape(value.shape[-2:])  # (1, P, D) -> (P, D)
+        var = _variable(flow, path)
+        want = var.get_value()
+        if want.shape != value.shape:
+            raise ValueError(f"{prefix}{name}: got shape {value.shape}, wanted {want.shape}")
+        var.set_value(jnp.asarray(value, want.dtype))
+    return flow
+
+
+def official_param_count(state_dict: Mapping[str, Any], prefix: str = "") -> int:
+    """Parameter count of an official state_dict (the RoPE buffer is not a parameter)."""
+    return sum(
+        int(np.prod(np.shape(v)))
+        for k, v in state_dict.items()
+        if k.startswith(prefix) and k[len(prefix) :] != _INV_FREQ
+    )

@@ -1,0 +1,367 @@
+"""Turn sampled layouts into stored scenes: ego frame, agents, expert, reference, BEV, caption.
+
+`generate_scene(seed, split, index, config)` is a pure function of its arguments: scene
+`index` of a split draws from `np.random.default_rng([seed, split_id, index])`, so the data
+set does not depend on how the work is split across processes. A layout whose expert fails a
+check (at-fault collision, leaving the drivable area, controls outside the limits) is
+redrawn from the same stream, up to `max_attempts` times.
+
+Reference trajectory (PDM-Closed style, REFERENCE.md section 7): IDM at target speeds
+{0.2, 0.4, 0.6, 0.8, 1.0} x the route's top limit times lateral offsets {-1, 0, 1} m of the
+route centreline (15 candidates, stored as `reference_candidates`). Two selectors:
+
+- "simple" (default, fast): among candidates without an at-fault collision (box overlap on
+  the planned poses at 0.1 s) and inside the drivable area, the one with the most progress
+  along the route (ties: the smaller offset); if none is clean, the collision-free one with
+  the most progress; otherwise the slowest.
+- "pdm": the candidate with the best PDM score (`cfjax.world.reference`), as PDM-Closed
+  does; far slower (a jitted LQR simulation and scoring of all 15 candidates).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import ml_dtypes
+import numpy as np
+
+from cfjax.kinematics.geometry import EGO_WHEELBASE
+from cfjax.metrics.scene import NUM_OBSERVATION_STEPS, MapLayer
+from cfjax.world import planner
+from cfjax.world.bev import BevConfig, render_bev
+from cfjax.world.maps import MAX_VERTICES
+from cfjax.world.paths import Path, points_to_local, to_local
+from cfjax.world.scenes import SCENE_TYPES, AgentSpec, Layout, sample_layout
+from cfjax.world.text import FrozenTextEncoder, caption
+
+SPLITS = {"train": 0, "test": 1, "val": 2}
+HISTORY_TIMES = np.array([-1.5, -1.0, -0.5, 0.0])  # s, 2 Hz history (last = now)
+FUTURE_TIMES = 0.1 * np.arange(NUM_OBSERVATION_STEPS)  # 0 .. 5 s
+CENTERLINE_SPACING = 2.0  # m
+REFERENCE_SPEEDS = (0.2, 0.4, 0.6, 0.8, 1.0)
+REFERENCE_OFFSETS = (-1.0, 0.0, 1.0)  # m
+MAX_PATH_ERROR = 0.5  # m, expert rollout vs its path samples
+
+
+class GenerationError(RuntimeError):
+    """No valid scene after `max_attempts` layouts."""
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldConfig:
+    """What a data set is generated with (stored in every shard's header)."""
+
+    bev: BevConfig = BevConfig()
+    vlm_dim: int = 64  # 1536 matches the ReCogDrive cache width
+    vlm_layers: int = 2
+    vlm_heads: int = 4
+    encoder_seed: int = 0
+    max_attempts: int = 50
+    reference_selector: str = "simple"  # or "pdm" (cfjax.world.reference)
+
+    def __post_init__(self):
+        if self.reference_selector not in ("simple", "pdm"):
+            raise ValueError(
+                f"WorldConfig.reference_selector: {self.reference_selector!r}, wanted "
+                "'simple' or 'pdm'"
+            )
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> WorldConfig:
+        d = dict(d)
+        d["bev"] = BevConfig(**d["bev"])
+        return cls(**d)
+
+    def encoder(self) -> FrozenTextEncoder:
+        return FrozenTextEncoder(self.vlm_dim, self.vlm_layers, self.vlm_heads,
+                                 seed=self.encoder_seed)  # fmt: skip
+
+
+def _agent_track(spec: AgentSpec, times: np.ndarray, ego_track) -> tuple[np.ndarray, ...]:
+    """Map-frame box (T, 5), velocity (T, 2), present (T,) of one agent at `times`."""
+    if spec.follow_lag is not None:
+        t_ego, s_ego, v_ego = ego_track
+        t = times - spec.follow_lag
+        s = np.interp(t, t_ego, s_ego, left=np.nan) - spec.follow_gap
+        v = np.interp(t, t_ego, v_ego)
+        early = t < t_ego[0]
+        s = np.where(early, s_ego[0] + v_ego[0] * (t - t_ego[0]) - spec.follow_gap, s)
+        v = np.where(early, v_ego[0], v)
+    else:
+        t = times
+        tau_max = (spec.v0 - spec.v_min) / spec.decel if spec.decel > 0 else 0.0
+        after = np.clip(t - spec.t_brake, 0.0, None) if np.isfinite(spec.t_brake) else 0.0 * t
+        tau = np.minimum(after, tau_max)
+        s = (
+            spec.s0
+            + spec.v0 * np.minimum(t, spec.t_brake)
+            + spec.v0 * tau
+            - 0.5 * spec.decel * tau**2
+            + spec.v_min * (after - tau)
+        )
+        v = spec.v0 - spec.decel * tau
+    present = (s >= 0.0) & (s <= spec.path.length)
+    pose = spec.path.sample(s)
+    box = np.concatenate([pose, np.broadcast_to([spec.length, spec.width], (len(times), 2))], -1)
+    vel = v[:, None] * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], -1)
+    return box, vel, present
+
+
+def _agents_to_ego(tracks, origin):
+    boxes = np.stack([t[0] for t in tracks])
+    vels = np.stack([t[1] for t in tracks])
+    present = np.stack([t[2] for t in tracks])
+    local = to_local(boxes[..., :3], origin)
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    vel = np.stack([c * vels[..., 0] + s * vels[..., 1], -s * vels[..., 0] + c * vels[..., 1]], -1)
+    return np.concatenate([local, boxes[..., 3:]], -1), vel, present
+
+
+def _ego_speeds(poses: np.ndarray, dt: float = 0.1) -> np.ndarray:
+    """Speeds (R, T) from consecutive rear-axle positions (R, T, 3), row 0 = origin."""
+    d = np.linalg.norm(np.diff(poses[..., :2], axis=-2), axis=-1) / dt
+    return np.concatenate([d[..., :1], d], -1)
+
+
+def _plan(lay: Layout, route: Path, box, vel, present, v0, a0):
+    """IDM rows: row 0 is the expert, rows 1.. the reference candidates."""
+    tracks = planner.project_tracks(route, box, vel, present)
+    offsets = [lay.expert_offset] + [
+        np.full(route.s.shape, o) for o in REFERENCE_OFFSETS for _ in REFERENCE_SPEEDS
+    ]
+    top = float(lay.limit.max())
+    targets = np.array([np.inf] + [f * top for _ in REFERENCE_OFFSETS for f in REFERENCE_SPEEDS])
+    by_offset = {o: planner.speed_envelope(route, np.full(route.s.shape, o), lay.limit)
+                 for o in REFERENCE_OFFSETS}  # fmt: skip
+    envelopes = [planner.speed_envelope(route, offsets[0], lay.limit)] + [
+        by_offset[o] for o in REFERENCE_OFFSETS for _ in REFERENCE_SPEEDS
+    ]
+    s, v = planner.idm_rollout(
+        route, np.stack(offsets), targets, np.stack(envelopes), tracks, v0, a0, lay.s_ego,
+        lay.stop_s,
+    )  # fmt: skip
+    return offsets, s, v
+
+
+def _check(poses8: np.ndarray, box, present, drivable) -> tuple[np.ndarray, np.ndarray]:
+    """(collided, off_road) per row of 8-pose trajectories (R, 8, 3) over 41 steps."""
+    fine = planner.resample_poses(poses8, 41)
+    speed = _ego_speeds(fine)
+    collided = planner.at_fault_collisions(fine, speed, box[:, :41], present[:, :41])
+    off = planner.off_drivable(fine, drivable)
+    return collided, off
+
+
+def _try_layout(lay: Layout, cfg: WorldConfig):
+    origin = lay.route.sample(np.array([lay.s_ego]))[0]
+    # A uniform 0.5 m grid along the route (the IDM indexes it directly).
+    route = lay.route.slice(0.0, lay.route.length).transform(origin)
+    lay.limit = np.interp(route.s, lay.route.s, lay.limit)
+    lay.expert_offset = np.interp(route.s, lay.route.s, lay.expert_offset)
+    polygons = [points_to_local(p, origin) for p in lay.map.polygons]
+    layers = np.array(lay.map.layers, np.int64)
+    drivable_layers = (int(MapLayer.ROADBLOCK), int(MapLayer.INTERSECTION))
+    drivable = [p for p, layer in zip(polygons, layers) if layer in drivable_layers]
+    times = np.concatenate([HISTORY_TIMES, FUTURE_TIMES])
+    scripted = [a for a in lay.agents if a.follow_lag is None]
+    followers = [a for a in lay.agents if a.follow_lag is not None]
+    v0, a0 = float(lay.v0), float(lay.a0)
+    if scripted:
+        box, vel, present = _agents_to_ego([_agent_track(a, times, None) for a in scripted], origin)
+    else:
+        box, vel, present = np.zeros((0, 55, 5)), np.zeros((0, 55, 2)), np.zeros((0, 55), bool)
+    fut = slice(4, None)
+    offsets, s, v = _plan(lay, route, box[:, fut], vel[:, fut], present[:, fut], v0, a0)
+
+    # Expert: 10 samples at 0.5 s of row 0, made reachable by the Chain's integrator.
+    cache: dict = {}
+    samples, speeds = planner.row_poses(route, offsets[0], s[0, 5::5], v[0, 5::5])
+    samples = to_local(samples, np.zeros(3))
+    expert10, controls = planner.unicycle_from_samples(samples, speeds, v0)
+    if np.max(np.linalg.norm(expert10[:, :2] - samples[:, :2], axis=-1)) > MAX_PATH_ERROR:
+        return None
+    if np.any(controls[:8, 0] < planner.ACCEL_LIMITS[0]) or np.any(
+        controls[:8, 0] > planner.ACCEL_LIMITS[1]
+    ):
+        return None
+    if np.any(np.abs(controls[:8, 1]) > planner.YAW_RATE_LIMIT):
+        return None
+
+    if followers:
+        ego_track = (FUTURE_TIMES, s[0], v[0])
+        # Followers replay the ego track in the map frame (route arc length is frame-free).
+        f_tracks = [_agent_track(a, times, ego_track) for a in followers]
+        fb, fv, fp = _agents_to_ego(f_tracks, origin)
+        box = np.concatenate([box, fb])
+        vel = np.concatenate([vel, fv])
+        present = np.concatenate([present, fp])
+        scripted = scripted + followers
+
+    collided, off = _check(expert10[None, :8], box[:, fut], present[:, fut], drivable)
+    if collided[0] or off[0]:
+        return None
+
+    # Reference: PDM-Closed-style candidates with the simple selector (module docstring).
+    ref_poses = np.stack(
+        [planner.row_poses(route, offsets[r], s[r, 5:41:5], v[r, 5:41:5], cache)[0]
+         for r in range(1, len(offsets))]
+    )  # fmt: skip
+    ref_collided, ref_off = _check(ref_poses, box[:, fut], present[:, fut], drivable)
+    prog = planner.progress(route, ref_poses)
+    abs_off = np.array([abs(o) for o in REFERENCE_OFFSETS for _ in REFERENCE_SPEEDS])
+    clean = ~ref_collided & ~ref_off
+    if clean.any():
+        key = np.where(clean, prog - 1e-3 * abs_off, -np.inf)
+    elif (~ref_collided).any():
+        key = np.where(~ref_collided, prog - 1e-3 * abs_off, -np.inf)
+    else:
+        key = -prog
+    reference = ref_poses[int(np.argmax(key))]
+
+    kappa0 = float(np.interp(lay.s_ego, route.s, np.gradient(np.unwrap(route.heading)) / 0.5))
+    initial_state = np.zeros(11)
+    initial_state[3], initial_state[5] = v0, a0
+    initial_state[7] = np.arctan(EGO_WHEELBASE * kappa0)
+    initial_state[9] = v0 * kappa0
+    command = np.zeros(4)
+    command[lay.command] = 1.0
+    ego_status = np.concatenate([np.zeros(3), [v0, 0.0, a0, 0.0], command])
+
+    n_c = max(int(np.ceil(route.length / CENTERLINE_SPACING)), 1) + 1
+    centerline = route.sample(np.linspace(0.0, route.length, n_c))
+    types = np.array([int(a.kind) for a in scripted], np.int64)
+    bev = render_bev(cfg.bev, polygons, layers, np.array(lay.map.on_route), box[:, :4],
+                     present[:, :4], types)  # fmt: skip
+    return dict(
+        polygons=polygons,
+        layers=layers,
+        on_route=np.array(lay.map.on_route),
+        lanes=[points_to_local(lane.path.points[::4], origin) for lane in lay.map.lanes],
+        centerline=centerline,
+        agent_box=box,
+        agent_velocity=vel,
+        agent_present=present,
+        agent_type=types,
+        agent_is_dynamic=np.array([a.dynamic for a in scripted], bool),
+        expert=expert10[:8],
+        expert_long=planner.long_target(expert10),
+        reference=reference,
+        reference_candidates=ref_poses,
+        initial_state=initial_state,
+        ego_status=ego_status,
+        bev=bev,
+    )
+
+
+def generate_scene(seed: int, split: str, index: int, cfg: WorldConfig) -> dict:
+    """One scene as a dict of numpy arrays (the shard record, without `vlm_hidden`).
+
+    Raises GenerationError if no layout passes the expert checks in `cfg.max_attempts`.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"generate_scene: split {split!r} is not one of {sorted(SPLITS)}")
+    rng = np.random.default_rng([seed, SPLITS[split], index])
+    geo, attempts = None, 0
+    while geo is None:
+        if attempts == cfg.max_attempts:
+            raise GenerationError(
+                f"scene {split}/{index} (seed {seed}): no valid layout in {attempts} tries"
+            )
+        lay = sample_layout(rng)
+        geo = _try_layout(lay, cfg)
+        attempts += 1
+    route_exit = None
+    if lay.scene_type == "junction":
+        route_exit = int(np.argmax(_exit_direction(geo["centerline"])))
+    text = caption(lay.semantics, lay.scene_type, lay.command, route_exit, rng)
+    return to_record(geo, lay, index, attempts, text, cfg)
+
+
+def _exit_direction(centerline: np.ndarray) -> np.ndarray:
+    """Scores (left, straight, right) of the route's final heading."""
+    h = centerline[-1, 2]
+    return np.array([h > np.pi / 4, abs(h) <= np.pi / 4, h < -np.pi / 4], float)
+
+
+def to_record(geo: dict, lay: Layout, index: int, attempts: int, text: str, cfg: WorldConfig):
+    """Flatten a planned scene into the schema's arrays (see `cfjax.data.schema`)."""
+    polys = geo["polygons"]
+    if any(len(p) > MAX_VERTICES for p in polys):
+        raise GenerationError(f"scene {index}: a polygon has more than {MAX_VERTICES} vertices")
+    lanes = geo["lanes"]
+    sem = lay.semantics
+    f32 = np.float32
+    return {
+        "scene_id": np.array(index, np.int64),
+        "scene_type": np.array(SCENE_TYPES.index(lay.scene_type), np.int8),
+        "command": np.array(lay.command, np.int8),
+        "attempts": np.array(attempts, np.int16),
+        "ego_status": geo["ego_status"].astype(f32),
+        "initial_state": geo["initial_state"].astype(f32),
+        "expert": geo["expert"].astype(f32),
+        "expert_long": geo["expert_long"].astype(f32),
+        "reference": geo["reference"].astype(f32),
+        "reference_candidates": geo["reference_candidates"].astype(f32),
+        "bev": np.packbits(geo["bev"].reshape(geo["bev"].shape[0], -1), axis=-1),
+        "polygon_vertices": np.concatenate(polys).astype(f32),
+        "polygon_num_vertices": np.array([len(p) for p in polys], np.int32),
+        "polygon_layer": geo["layers"].astype(np.int8),
+        "polygon_on_route": geo["on_route"].astype(bool),
+        "lane_points": np.concatenate(lanes).astype(f32),
+        "lane_num_points": np.array([len(p) for p in lanes], np.int32),
+        "centerline": geo["centerline"].astype(f32),
+        "agent_box": geo["agent_box"][:, 4:].astype(f32),
+        "agent_velocity": geo["agent_velocity"][:, 4:].astype(f32),
+        "agent_present": geo["agent_present"][:, 4:].astype(bool),
+        "agent_history_box": geo["agent_box"][:, :4].astype(f32),
+        "agent_history_present": geo["agent_present"][:, :4].astype(bool),
+        "agent_type": geo["agent_type"].astype(np.int8),
+        "agent_is_dynamic": geo["agent_is_dynamic"].astype(bool),
+        "agent_id": np.arange(len(geo["agent_type"]), dtype=np.int32),
+        "traffic_light": np.array(sem.get("traffic_light", 0), np.int8),
+        "closed_exit": np.array(sem.get("closed_exit", -1), np.int8),
+        "construction": np.array(bool(sem.get("construction", False))),
+        "lead_braking": np.array(bool(sem.get("lead_braking", False))),
+        "lane_change": np.array(sem.get("lane_change", 0), np.int8),
+        "speed_limit": np.array(sem.get("speed_limit", 0.0), f32),
+        "caption": np.frombuffer(text.encode("utf-8"), np.uint8).copy(),
+    }
+
+
+def generate_scenes(
+    seed: int, split: str, indices, cfg: WorldConfig, encoder: FrozenTextEncoder | None = None
+) -> list[dict]:
+    """Scenes `indices` of a split, with VLM stand-in hidden states (bfloat16, unpadded).
+
+    Captions are encoded one at a time, so a scene's hidden states are bit-identical however
+    the indices are grouped into shards or workers.
+    """
+    encoder = encoder or cfg.encoder()
+    records = [generate_scene(seed, split, int(i), cfg) for i in indices]
+    for r in records:
+        (h,) = encoder.encode([r["caption"].tobytes().decode("utf-8")])
+        r["vlm_hidden"] = h.astype(ml_dtypes.bfloat16)
+    if cfg.reference_selector == "pdm" and records:
+        from cfjax.world.reference import select_reference_pdm
+
+        select_reference_pdm(records, candidate_offsets(), cfg.bev.size)
+    return records
+
+
+def candidate_offsets() -> np.ndarray:
+    """Lateral offset [m] of each of the 15 reference candidates, in stored order."""
+    return np.array([o for o in REFERENCE_OFFSETS for _ in REFERENCE_SPEEDS])
+
+
+__all__ = [
+    "SPLITS",
+    "WorldConfig",
+    "GenerationError",
+    "generate_scene",
+    "generate_scenes",
+    "candidate_offsets",
+    "to_record",
+]
