@@ -20,7 +20,7 @@ import math
 import jax
 import jax.numpy as jnp
 from flax import nnx
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Bool, Float
 
 TORCH_LN_EPS = 1e-5
 
@@ -43,6 +43,25 @@ def split_key(key: jax.Array | None, num: int) -> list[jax.Array | None]:
     if key is None:
         return [None] * num
     return list(jax.random.split(key, num))
+
+
+# torch's default Linear init, U(+-1/sqrt(fan_in)) for the kernel. Uniform draws are also far
+# cheaper to compile than the truncated normal of `nnx.Linear`'s default.
+TORCH_KERNEL_INIT = jax.nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+
+
+def linear(
+    in_features: int,
+    out_features: int,
+    *,
+    rngs: nnx.Rngs,
+    use_bias: bool = True,
+    kernel_init=TORCH_KERNEL_INIT,
+) -> nnx.Linear:
+    """`nnx.Linear` with kernel (in, out), torch's default kernel init and a zero bias."""
+    return nnx.Linear(
+        in_features, out_features, use_bias=use_bias, kernel_init=kernel_init, rngs=rngs
+    )
 
 
 def layer_norm(
@@ -86,8 +105,8 @@ class MLP(nnx.Module):
         dropout_rate: float = 0.0,
         rngs: nnx.Rngs,
     ):
-        self.fc1 = nnx.Linear(in_features, hidden_features, rngs=rngs)
-        self.fc2 = nnx.Linear(hidden_features, out_features, rngs=rngs)
+        self.fc1 = linear(in_features, hidden_features, rngs=rngs)
+        self.fc2 = linear(hidden_features, out_features, rngs=rngs)
         self.activation = activation
         self.dropout_rate = dropout_rate
 
@@ -113,8 +132,8 @@ class MultiheadAttention(nnx.Module):
         self.d_model = d_model
         self.num_heads = num_heads
         self.dropout_rate = dropout_rate
-        self.in_proj = nnx.Linear(d_model, 3 * d_model, rngs=rngs)
-        self.out_proj = nnx.Linear(d_model, d_model, rngs=rngs)
+        self.in_proj = linear(d_model, 3 * d_model, rngs=rngs)
+        self.out_proj = linear(d_model, d_model, rngs=rngs)
 
     def _heads(self, x: Array) -> Array:
         return x.reshape(x.shape[:-1] + (self.num_heads, self.d_model // self.num_heads))
@@ -170,10 +189,12 @@ class GRUCell(nnx.Module):
 
     def __init__(self, in_features: int, hidden_features: int, *, rngs: nnx.Rngs):
         self.hidden_features = hidden_features
-        self.input_proj = nnx.Linear(in_features, 3 * hidden_features, rngs=rngs)
-        self.hidden_proj = nnx.Linear(hidden_features, 3 * hidden_features, rngs=rngs)
+        self.input_proj = linear(in_features, 3 * hidden_features, rngs=rngs)
+        self.hidden_proj = linear(hidden_features, 3 * hidden_features, rngs=rngs)
 
-    def __call__(self, x: Float[Array, "... Din"], h: Float[Array, "... D"]) -> Float[Array, "... D"]:
+    def __call__(
+        self, x: Float[Array, "... Din"], h: Float[Array, "... D"]
+    ) -> Float[Array, "... D"]:
         gi_r, gi_z, gi_n = jnp.split(self.input_proj(x), 3, axis=-1)
         gh_r, gh_z, gh_n = jnp.split(self.hidden_proj(h), 3, axis=-1)
         r = jax.nn.sigmoid(gi_r + gh_r)
@@ -221,6 +242,12 @@ def count_params(module: nnx.Module) -> int:
     return int(sum(x.size for x in jax.tree.leaves(state)))
 
 
-def time_indices(num: int) -> Int[Array, " N"]:
-    """0, 1, ..., num - 1 as int32 (step indices for the Chain's time embedding)."""
-    return jnp.arange(num, dtype=jnp.int32)
+def jit_init(factory):
+    """Build `factory()` (a zero-argument module constructor) with its initialisers compiled
+    as one XLA program instead of one eager dispatch per parameter; returns the module.
+
+    Same parameters as calling `factory()` directly (same RNG streams).
+    """
+    graphdef, _ = nnx.split(nnx.eval_shape(factory))
+    state = jax.jit(lambda: nnx.split(factory())[1])()
+    return nnx.merge(graphdef, state)
