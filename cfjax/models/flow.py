@@ -66,6 +66,8 @@ class FlowConfig:
         "trajectory" (Table 4a ablation): the sample is the trajectory itself.
       delta_scale: the sample is scaled by this before decoding (1 in the release).
       num_train_timesteps: T of the diffusion schedule (and flow-matching time buckets).
+      remat: rematerialise each DiT block in the backward pass (`jax.checkpoint`): activations of
+        a block are recomputed instead of stored, trading compute for memory.
     """
 
     d_model: int = 256
@@ -79,6 +81,7 @@ class FlowConfig:
     space: Literal["residual", "trajectory"] = "residual"
     delta_scale: float = 1.0
     num_train_timesteps: int = diffusion.NUM_TRAIN_TIMESTEPS
+    remat: bool = False
 
     def __post_init__(self):
         if self.d_model % self.num_heads:
@@ -439,6 +442,18 @@ class Flow(nnx.Module):
         mask = context.mask if cfg.honour_vlm_mask else None
         num_poses = cfg.num_poses
 
+        def block_call(blk, x, mod, k, v, mask_b):
+            if not cfg.remat:
+                return blk(x, mod, k, v, mask_b, num_poses)
+            # Rebuild the block inside the checkpointed function from its (graphdef, state),
+            # so nothing outside the rematerialised trace is touched.
+            graphdef, params = nnx.split(blk)
+
+            def pure(params, x, mod, k, v, mask_b):
+                return nnx.merge(graphdef, params)(x, mod, k, v, mask_b, num_poses)
+
+            return jax.checkpoint(pure)(params, x, mod, k, v, mask_b)
+
         def per_sample(z_b, t_b, ego_b, ctx_b, mask_b, prop_b):
             cond = self.condition(t_b, ego_b)
             mods = [blk.modulation(cond) for blk in self.blocks]
@@ -457,7 +472,7 @@ class Flow(nnx.Module):
                     p_tok = self.proposal_encoder(prop_k) + self.position_embedding[:num_poses]
                     x = jnp.concatenate([x + types[0], p_tok + types[1]], axis=0)
                 for blk, mod, k, v in zip(self.blocks, mods, ctx_b.keys, ctx_b.values):
-                    x = blk(x, mod, k, v, mask_b, num_poses)
+                    x = block_call(blk, x, mod, k, v, mask_b)
                 return self.output(_modulate(x[:num_poses], shift, scale))
 
             return jax.vmap(per_mode)(z_b, prop_b)

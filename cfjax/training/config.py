@@ -47,8 +47,8 @@ class ModelConfig:
 class TrainConfig:
     """Two stages (REFERENCE.md section 5); lr = base_lr * sqrt(global_batch / 64)."""
 
-    stage1_steps: int = 600
-    stage2_steps: int = 600
+    stage1_steps: int = 500
+    stage2_steps: int = 300
     batch_size: int = 16
     base_lr: float = 2e-4
     weight_decay: float = 1e-4

@@ -1,0 +1,139 @@
+"""Planar predicates of the PDM score on padded arrays (shapely semantics, NAVSIM's choices).
+
+- `points_in_polygons`: strict containment (a point on the boundary is outside), even-odd
+  crossing rule on padded rings; shapely `contains` for simple polygons.
+- `boxes_intersect`: convex quad vs quad by the separating-axis test; touching counts
+  (shapely `intersects`).
+- `segment_intersects_box`: segment vs convex quad, separating axes of both; touching counts.
+- `project_onto_polyline`: arc length of the closest point (shapely `line_locate_point`,
+  first segment on ties).
+All take any number of leading batch dims and broadcast like numpy.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+
+def _next_vertex(
+    vertices: Float[Array, "... V 2"], mask: Bool[Array, "... V"]
+) -> Float[Array, "... V 2"]:
+    """Vertex k + 1 of each ring, wrapping to vertex 0 after the last real one (mask prefix)."""
+    rolled = jnp.roll(vertices, -1, axis=-2)
+    rolled_mask = jnp.roll(mask, -1, axis=-1)
+    return jnp.where(rolled_mask[..., None], rolled, vertices[..., :1, :])
+
+
+def points_in_polygons(
+    points: Float[Array, "... N 2"],
+    vertices: Float[Array, "... P V 2"],
+    vertex_mask: Bool[Array, "... P V"],
+) -> Bool[Array, "... N P"]:
+    """Strict point-in-polygon for every (point, polygon) pair.
+
+    Inside = odd number of edges a -> b crossing the ray +x from the point p (half-open rule
+    on y: min(a_y, b_y) <= p_y < max(a_y, b_y), and p left of the edge taken upwards, i.e.
+    cross = (b - a) x (p - a) has the sign of b_y - a_y) AND p on no edge (cross = 0 inside
+    the edge's bounding box). Padded vertices contribute no edges. Per-edge terms are
+    computed once per polygon; the per-(point, edge) work is one fused integer reduction.
+    """
+    b = _next_vertex(vertices, vertex_mask)
+    ax, ay = vertices[..., 0], vertices[..., 1]
+    dx, dy = b[..., 0] - ax, b[..., 1] - ay
+    x_lo, x_hi = jnp.minimum(ax, b[..., 0]), jnp.maximum(ax, b[..., 0])
+    y_lo, y_hi = jnp.minimum(ay, b[..., 1]), jnp.maximum(ay, b[..., 1])
+    y_lo = jnp.where(vertex_mask, y_lo, jnp.inf)  # padding edges match no y
+    up = jnp.where(dy > 0, 1.0, -1.0).astype(vertices.dtype)
+    ax, ay, dx, dy, x_lo, x_hi, y_lo, y_hi, up = (
+        z[..., None, :, :] for z in (ax, ay, dx, dy, x_lo, x_hi, y_lo, y_hi, up)
+    )  # (..., 1, P, V)
+    px, py = points[..., :, None, None, 0], points[..., :, None, None, 1]
+    cross = dx * (py - ay) - dy * (px - ax)
+    crossing = (py >= y_lo) & (py < y_hi) & (cross * up > 0)
+    on_edge = (cross == 0) & (py >= y_lo) & (py <= y_hi) & (px >= x_lo) & (px <= x_hi)
+    # V < 2**16 edges per ring: the low bits count crossings, the high bits boundary hits.
+    total = jnp.sum(crossing.astype(jnp.int32) + on_edge.astype(jnp.int32) * 65536, axis=-1)
+    return (total % 2 == 1) & (total < 65536)
+
+
+def _edge_normals(quad: Float[Array, "... 4 2"]) -> list[tuple[Array, Array]]:
+    """The two distinct edge normals (x, y) of a rectangle-like convex quad (edges 0-1, 1-2)."""
+    normals = []
+    for i in (0, 1):
+        ex = quad[..., i + 1, 0] - quad[..., i, 0]
+        ey = quad[..., i + 1, 1] - quad[..., i, 1]
+        normals.append((-ey, ex))
+    return normals
+
+
+def _separated(axes: list[tuple[Array, Array]], p: Array, q: Array) -> Bool[Array, "..."]:
+    """Some axis on which the projections of the point sets p, q (..., n, 2) are strictly apart.
+
+    Unrolled over the few axes and points (static sizes) so that XLA fuses the whole test into
+    one elementwise kernel instead of materialising (..., axes, points) products.
+    """
+    apart = None
+    for nx, ny in axes:
+        proj_p = [nx * p[..., k, 0] + ny * p[..., k, 1] for k in range(p.shape[-2])]
+        proj_q = [nx * q[..., k, 0] + ny * q[..., k, 1] for k in range(q.shape[-2])]
+        p_lo, p_hi = functools.reduce(jnp.minimum, proj_p), functools.reduce(jnp.maximum, proj_p)
+        q_lo, q_hi = functools.reduce(jnp.minimum, proj_q), functools.reduce(jnp.maximum, proj_q)
+        gap = (p_hi < q_lo) | (q_hi < p_lo)
+        apart = gap if apart is None else apart | gap
+    return apart
+
+
+def boxes_intersect(
+    box_a: Float[Array, "... 4 2"], box_b: Float[Array, "... 4 2"]
+) -> Bool[Array, "..."]:
+    """Oriented boxes (corner order FL, RL, RR, FR) intersect, touching included."""
+    return ~_separated(_edge_normals(box_a) + _edge_normals(box_b), box_a, box_b)
+
+
+def segment_intersects_box(
+    start: Float[Array, "... 2"], end: Float[Array, "... 2"], box: Float[Array, "... 4 2"]
+) -> Bool[Array, "..."]:
+    """Segment [start, end] meets the convex box (touching included).
+
+    Separating axes: the box's two edge normals and the segment's normal.
+    """
+    seg_normal = (-(end[..., 1] - start[..., 1]), end[..., 0] - start[..., 0])
+    seg_pts = jnp.stack([start, end], -2)
+    return ~_separated(_edge_normals(box) + [seg_normal], seg_pts, box)
+
+
+def project_onto_polyline(
+    points: Float[Array, "... N 2"],
+    polyline: Float[Array, "... C 2"],
+    mask: Bool[Array, "... C"],
+) -> Float[Array, "... N"]:
+    """Arc length along the polyline of the closest point to each point.
+
+    Per segment k: t = clip((p - a).(b - a) / |b - a|^2, 0, 1), distance |a + t (b - a) - p|;
+    the first segment with the smallest distance wins; result = s_k + t |b - a|. Segments
+    past the last real point (mask prefix) are ignored.
+    """
+    a = polyline[..., :-1, :]
+    b = polyline[..., 1:, :]
+    seg_ok = mask[..., 1:]
+    seg = b - a
+    seg_len2 = jnp.sum(seg * seg, axis=-1)
+    seg_len = jnp.sqrt(seg_len2)
+    start = jnp.concatenate(
+        [jnp.zeros_like(seg_len[..., :1]), jnp.cumsum(jnp.where(seg_ok, seg_len, 0.0), -1)], -1
+    )[..., :-1]
+    rel = points[..., :, None, :] - a[..., None, :, :]  # (..., N, C-1, 2)
+    safe_len2 = jnp.where(seg_len2 > 0, seg_len2, 1.0)
+    t = jnp.sum(rel * seg[..., None, :, :], axis=-1) / safe_len2[..., None, :]
+    t = jnp.where(seg_len2[..., None, :] > 0, jnp.clip(t, 0.0, 1.0), 0.0)
+    closest = a[..., None, :, :] + t[..., None] * seg[..., None, :, :]
+    dist2 = jnp.sum((closest - points[..., :, None, :]) ** 2, axis=-1)
+    dist2 = jnp.where(seg_ok[..., None, :], dist2, jnp.inf)
+    k = jnp.argmin(dist2, axis=-1)  # (..., N)
+    s_k = jnp.take_along_axis(start[..., None, :], k[..., None], axis=-1)[..., 0]
+    t_k = jnp.take_along_axis(t, k[..., None], axis=-1)[..., 0]
+    len_k = jnp.take_along_axis(seg_len[..., None, :], k[..., None], axis=-1)[..., 0]
+    return s_k + t_k * len_k

@@ -1,0 +1,510 @@
+"""The NAVSIM v1.1 PDM score, vectorised over (scene, candidate) and jit-able.
+
+    PDMS = NC * DAC * (5 EP + 5 TTC + 2 C + 0 DDC) / 12        (REFERENCE.md section 7)
+
+`pdm_score(scenes, candidates)` simulates every candidate (B, K, 8, 3) and the scene's
+PDM-Closed reference with the LQR tracker, scores all of them on the 41 simulated states and
+normalises each candidate's progress by the best of {reference, candidate}, exactly as NAVSIM
+scores the pair (index 0 = PDM-Closed, index 1 = yours) for every submitted trajectory.
+Behaviour follows the fixture README section 4.4 and its surprises (section 5): t = 0 scored,
+strict containment for areas, touching counts for collisions, sticky and separate ignore lists,
+angles from the rear axle, first-appearance speeds for stopped tracks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax import lax
+from jaxtyping import Array, Bool, Float, Int
+
+from cfjax.kinematics import (
+    EGO_REAR_AXLE_TO_CENTER,
+    box_corners,
+    ego_box_corners,
+    global_to_local,
+    rotation,
+)
+from cfjax.metrics.comfort import comfort_score
+from cfjax.metrics.geometry import (
+    boxes_intersect,
+    points_in_polygons,
+    project_onto_polyline,
+    segment_intersects_box,
+)
+from cfjax.metrics.scene import (
+    AGENT_TYPES,
+    DRIVABLE_LAYERS,
+    LANE_LAYERS,
+    NUM_OBSERVATION_STEPS,
+    MapLayer,
+    PDMScene,
+)
+from cfjax.metrics.tracker import TrackerParams, simulate_trajectory
+
+
+@dataclasses.dataclass(frozen=True)
+class PDMConfig:
+    """Scorer constants; the defaults are NAVSIM v1.1's `PDMScorerConfig` (README 4.0)."""
+
+    tracker: TrackerParams = TrackerParams()
+    weight_progress: float = 5.0
+    weight_ttc: float = 5.0
+    weight_comfort: float = 2.0
+    weight_ddc: float = 0.0
+    collision_stopped_speed: float = 5e-2  # m/s, <= is stopped (ego and track)
+    ttc_stopped_speed: float = 5e-3  # m/s, < skips TTC
+    ttc_future_steps: tuple[int, ...] = (0, 3, 6, 9)
+    progress_threshold: float = 5.0  # m, strict >
+    ddc_horizon_steps: int = 10
+    ddc_compliance: float = 2.0  # m
+    ddc_violation: float = 6.0  # m
+    ahead_deg: float = 30.0
+    behind_deg: float = 150.0
+    static_collision_score: float = 0.5
+    # Performance only (results are exact either way): polygons tested per window of
+    # 41 / cull_windows steps after the bounding-box cull; None tests every polygon.
+    polygons_per_window: int | None = 16
+    cull_windows: int = 4
+
+
+@struct.dataclass
+class PDMResult:
+    """Sub-scores per (scene, candidate), all (B, K); invalid candidates score 0 everywhere.
+
+    nc {0, 0.5, 1}, dac {0, 1}, ddc {0, 0.5, 1}, ttc {0, 1}, ep [0, 1], comfort {0, 1},
+    pdms = nc * dac * (5 ep + 5 ttc + 2 comfort) / 12; progress_raw [m] along the route
+    before weighting; collision_time / ttc_time: first step (0..40) of an at-fault collision /
+    TTC violation, inf if none; valid: the candidate's poses were finite.
+    """
+
+    nc: Float[Array, "B K"]
+    dac: Float[Array, "B K"]
+    ddc: Float[Array, "B K"]
+    ttc: Float[Array, "B K"]
+    ep: Float[Array, "B K"]
+    comfort: Float[Array, "B K"]
+    pdms: Float[Array, "B K"]
+    progress_raw: Float[Array, "B K"]
+    collision_time: Float[Array, "B K"]
+    ttc_time: Float[Array, "B K"]
+    valid: Bool[Array, "B K"]
+
+
+def _isin(values, choices) -> Bool[Array, "..."]:
+    return jnp.any(values[..., None] == jnp.asarray([int(c) for c in choices]), axis=-1)
+
+
+def _relative_angle_deg(
+    pose: Float[Array, "... 3"], point: Float[Array, "... 2"]
+) -> Float[Array, "..."]:
+    """arccos(heading . (point - pose) / |point - pose|) in degrees, nuPlan's helper.
+
+    NaN when the point is on the pose or the dot product rounds above 1 (README surprise 15):
+    then it is neither ahead nor behind, as in the official code.
+    """
+    d = point - pose[..., :2]
+    unit = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    dot = jnp.cos(pose[..., 2]) * unit[..., 0] + jnp.sin(pose[..., 2]) * unit[..., 1]
+    return jnp.degrees(jnp.arccos(dot))
+
+
+def _ego_points(states: Float[Array, "T 11"]) -> Float[Array, "T 6 2"]:
+    """4 box corners (FL, RL, RR, FR), the box centre and the rear axle per step."""
+    corners = ego_box_corners(states[..., :3])
+    h = states[..., 2]
+    centre = states[..., :2] + EGO_REAR_AXLE_TO_CENTER * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)
+    return jnp.concatenate([corners, centre[:, None], states[:, None, :2]], axis=-2)
+
+
+def _areas_from_containment(
+    inside: Bool[Array, "T 6 P"], layer: Int[Array, "T P"], on_route: Bool[Array, "T P"]
+) -> tuple[Bool[Array, "... T"], Bool[Array, "... T"], Bool[Array, "... T"], Bool[Array, "... T"]]:
+    drivable = _isin(layer, DRIVABLE_LAYERS)
+    lane = _isin(layer, LANE_LAYERS)
+    corner_in = inside[:, :4, :]  # (T, 4, P)
+    non_drivable = jnp.any(~jnp.any(corner_in & drivable[:, None], axis=-1), axis=-1)
+    lanes_touched = jnp.sum(jnp.any(corner_in, axis=1) & lane, axis=-1)
+    one_lane_holds_all = jnp.any(jnp.all(corner_in, axis=1) & lane, axis=-1)
+    multiple_lanes = (lanes_touched > 1) & ~one_lane_holds_all
+    oncoming = ~jnp.any(inside[:, 4, :] & lane & on_route, axis=-1)
+    in_intersection = jnp.any(inside[:, 5, :] & (layer == MapLayer.INTERSECTION), axis=-1)
+    return multiple_lanes, non_drivable, oncoming, in_intersection
+
+
+def ego_areas(
+    scene: PDMScene, states: Float[Array, "T 11"]
+) -> tuple[Bool[Array, "... T"], Bool[Array, "... T"], Bool[Array, "... T"], Bool[Array, "... T"]]:
+    """(multiple_lanes, non_drivable, oncoming, rear_axle_in_intersection) per step.
+
+    Strict containment of the 4 corners, the box centre and the rear axle (README 4.4):
+    non_drivable = some corner in no drivable polygon; multiple_lanes = more than one lane
+    polygon holds a corner and none holds all four; oncoming = the centre in no on-route lane.
+    """
+    inside = points_in_polygons(
+        _ego_points(states), scene.polygon_vertices, scene.polygon_vertex_mask
+    )
+    n = states.shape[0]
+    layer = jnp.broadcast_to(scene.polygon_layer, (n,) + scene.polygon_layer.shape)
+    on_route = jnp.broadcast_to(scene.polygon_on_route, layer.shape)
+    return _areas_from_containment(inside, layer, on_route)
+
+
+def ego_areas_culled(
+    scene: PDMScene, states: Float[Array, "T 11"], max_polygons: int, windows: int = 4
+):
+    """`ego_areas` testing only the polygons whose bounding box meets the proposal's.
+
+    The steps are split into `windows` consecutive windows; a window's box is the bounding
+    box of its ego boxes. All six points of a step lie in its window's box, and a point outside
+    a polygon's bounding box is not strictly inside the polygon, so the result is exact
+    whenever at most `max_polygons` polygons pass the test in every window. One gather per
+    window keeps the per-edge terms small (M x V, shared by the window's steps).
+    Returns (areas, overflow): overflow = some window met more than `max_polygons` polygons.
+    """
+    n = states.shape[0]
+    per_window = -(-n // windows)
+    points = _ego_points(states)  # (T, 6, 2)
+    # Pad by repeating the last step so every window has the same length.
+    pad = per_window * windows - n
+    points = jnp.concatenate([points, jnp.repeat(points[-1:], pad, axis=0)], axis=0)
+    points = points.reshape(windows, per_window, 6, 2)
+    lo, hi = points.min(axis=(1, 2)), points.max(axis=(1, 2))  # (W, 2)
+    mask = scene.polygon_vertex_mask[..., None]
+    p_lo = jnp.min(jnp.where(mask, scene.polygon_vertices, jnp.inf), axis=-2)  # (P, 2)
+    p_hi = jnp.max(jnp.where(mask, scene.polygon_vertices, -jnp.inf), axis=-2)
+    near = jnp.all(hi[:, None] >= p_lo, axis=-1) & jnp.all(lo[:, None] <= p_hi, axis=-1)
+    near = near & (scene.polygon_layer >= 0)  # (W, P)
+    n_poly = scene.polygon_layer.shape[-1]
+    # top_k of (near, then lowest index): the near polygons first; unused slots take the
+    # empty polygon appended at index n_poly (no vertices, layer -1).
+    rank = near.astype(states.dtype) * 2.0 - jnp.arange(n_poly, dtype=states.dtype) / n_poly
+    value, pick = lax.top_k(rank, max_polygons)  # (W, M)
+    pick = jnp.where(value > 0, pick, n_poly)
+    vertices = jnp.concatenate([scene.polygon_vertices, scene.polygon_vertices[:1]], axis=0)
+    vmask = jnp.concatenate([scene.polygon_vertex_mask, jnp.zeros_like(mask[:1, :, 0])], axis=0)
+    layer = jnp.concatenate([scene.polygon_layer, -jnp.ones_like(scene.polygon_layer[:1])])
+    on_route = jnp.concatenate([scene.polygon_on_route, jnp.zeros_like(scene.polygon_on_route[:1])])
+    inside = points_in_polygons(points, vertices[pick][:, None], vmask[pick][:, None])
+    shape = (windows, per_window, max_polygons)
+    layer = jnp.broadcast_to(layer[pick][:, None], shape).reshape(-1, max_polygons)
+    on_route = jnp.broadcast_to(on_route[pick][:, None], shape).reshape(-1, max_polygons)
+    inside = inside.reshape(windows * per_window, 6, max_polygons)
+    areas = _areas_from_containment(inside, layer, on_route)
+    areas = tuple(area[:n] for area in areas)
+    return areas, jnp.any(jnp.sum(near, axis=-1) > max_polygons)
+
+
+def _agent_corners(scene: PDMScene) -> Float[Array, "A 51 4 2"]:
+    box = scene.agent_box
+    return box_corners(box[..., 0], box[..., 1], box[..., 2], box[..., 3], box[..., 4])
+
+
+def _first_seen_speed(scene: PDMScene) -> Float[Array, "... A"]:
+    """|v| at each agent's first present step (nuPlan keeps the first-seen object)."""
+    first = jnp.argmax(scene.agent_present, axis=-1)
+    vel = jnp.take_along_axis(scene.agent_velocity, first[:, None, None], axis=-2)[:, 0]
+    return jnp.hypot(vel[..., 0], vel[..., 1])
+
+
+def no_at_fault_collision(
+    scene: PDMScene,
+    states: Float[Array, "41 11"],
+    at_fault_lateral: Bool[Array, "41"],
+    config: PDMConfig = PDMConfig(),
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """NC and the first at-fault step for one proposal.
+
+    Types in order: stopped ego; stopped track (static class or first-seen speed <= 0.05);
+    agent behind (> 150 deg from the rear axle); front bumper FL-FR meets the agent; lateral.
+    At fault: stopped track, front, or lateral with `at_fault_lateral` (multiple lanes or
+    off-road). Not-at-fault contacts are ignored at later steps (lax.scan over 41 steps).
+    """
+    n = states.shape[0]
+    dtype = states.dtype
+    corners = ego_box_corners(states[:, :3])  # (T, 4, 2)
+    agents = jnp.swapaxes(_agent_corners(scene)[:, :n], 0, 1)  # (T, A, 4, 2)
+    present = jnp.swapaxes(scene.agent_present[:, :n], 0, 1) & scene.agent_valid  # (T, A)
+    overlap = boxes_intersect(corners[:, None], agents) & present
+
+    ego_speed = jnp.hypot(states[:, 3], states[:, 4])
+    ego_stopped = (ego_speed <= config.collision_stopped_speed)[:, None]
+    track_stopped = (~scene.agent_is_dynamic) | (
+        _first_seen_speed(scene) <= config.collision_stopped_speed
+    )
+    centres = jnp.swapaxes(scene.agent_box[:, :n, :2], 0, 1)  # (T, A, 2)
+    behind = _relative_angle_deg(states[:, None, :3], centres) > config.behind_deg
+    front = segment_intersects_box(corners[:, None, 0], corners[:, None, 3], agents)
+    at_fault = ~ego_stopped & (track_stopped | (~behind & (front | at_fault_lateral[:, None])))
+    value = jnp.where(
+        _isin(scene.agent_type, AGENT_TYPES), 0.0, config.static_collision_score
+    ).astype(dtype)
+
+    def step(carry, inputs):
+        ignored, nc, first = carry
+        t, hit, fault = inputs
+        active = hit & ~ignored
+        faulty = active & fault
+        nc = jnp.minimum(nc, jnp.min(jnp.where(faulty, value, 1.0)))
+        first = jnp.where(jnp.any(faulty), jnp.minimum(first, t), first)
+        return (ignored | (active & ~fault), nc, first), None
+
+    init = (jnp.zeros_like(scene.agent_valid), jnp.ones((), dtype), jnp.asarray(jnp.inf, dtype))
+    (_, nc, first), _ = lax.scan(step, init, (jnp.arange(n, dtype=dtype), overlap, at_fault))
+    return nc, first
+
+
+def time_to_collision(
+    scene: PDMScene,
+    states: Float[Array, "41 11"],
+    risky_area: Bool[Array, "41"],
+    config: PDMConfig = PDMConfig(),
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """TTC in {0, 1} and the first violating step for one proposal.
+
+    For step t and look-ahead f, the ego box translated by speed (cos h, sin h) 0.1 f meets
+    the agent box of observation t + f. Skipped if speed < 5e-3 or the agent is on the TTC
+    ignore list. Violation if the agent's centroid at t + f is ahead (< 30 deg from the rear
+    axle at t) or, where `risky_area` (multiple lanes, off-road, rear axle in an
+    intersection), not behind (<= 150 deg); otherwise the agent is ignored from then on.
+    The sticky list is a lax.scan over the (t, f) pairs in the official order.
+    """
+    n = states.shape[0]
+    dtype = states.dtype
+    future = jnp.asarray(config.ttc_future_steps)
+    corners = ego_box_corners(states[:, :3])  # (T, 4, 2)
+    speed = jnp.hypot(states[:, 3], states[:, 4])
+    h = states[:, 2]
+    velocity = speed[:, None] * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)  # (T, 2)
+    shift = velocity[:, None, :] * (future.astype(dtype) * 0.1)[None, :, None]  # (T, F, 2)
+    ego = corners[:, None] + shift[:, :, None, :]  # (T, F, 4, 2)
+    obs_idx = jnp.minimum(jnp.arange(n)[:, None] + future[None, :], NUM_OBSERVATION_STEPS - 1)
+    agents = jnp.moveaxis(_agent_corners(scene)[:, obs_idx], 0, 2)  # (T, F, A, 4, 2)
+    present = jnp.moveaxis(scene.agent_present[:, obs_idx], 0, 2) & scene.agent_valid
+    overlap = boxes_intersect(ego[:, :, None], agents) & present  # (T, F, A)
+    overlap = overlap & (speed >= config.ttc_stopped_speed)[:, None, None]
+
+    centres = jnp.moveaxis(scene.agent_box[:, obs_idx, :2], 0, 2)  # (T, F, A, 2)
+    angle = _relative_angle_deg(states[:, None, None, :3], centres)
+    ahead = angle < config.ahead_deg
+    behind = angle > config.behind_deg
+    violation = ahead | (risky_area[:, None, None] & ~behind)
+
+    def step(carry, inputs):
+        ignored, ttc, first = carry
+        t, hit, viol = inputs
+        active = hit & ~ignored
+        bad = jnp.any(active & viol)
+        ttc = jnp.where(bad, 0.0, ttc)
+        first = jnp.where(bad, jnp.minimum(first, t), first)
+        return (ignored | (active & ~viol), ttc, first), None
+
+    n_f = future.shape[0]
+    t_idx = jnp.repeat(jnp.arange(n, dtype=dtype), n_f)
+    xs = (t_idx, overlap.reshape(n * n_f, -1), violation.reshape(n * n_f, -1))
+    init = (jnp.zeros_like(scene.agent_valid), jnp.ones((), dtype), jnp.asarray(jnp.inf, dtype))
+    (_, ttc, first), _ = lax.scan(step, init, xs)
+    return ttc, first
+
+
+def driving_direction_compliance(
+    states: Float[Array, "41 11"], oncoming: Bool[Array, "41"], config: PDMConfig = PDMConfig()
+) -> Float[Array, ""]:
+    """DDC: the largest distance the box centre travels against traffic in any 1 s window.
+
+    s_t = |c_t - c_{t-1}| where oncoming at t (s_0 = 0); m = max_t sum_{t-10..t} s; DDC = 1 if
+    m < 2 m, 0.5 if m < 6 m, else 0.
+    """
+    h = states[:, 2]
+    centre = states[:, :2] + EGO_REAR_AXLE_TO_CENTER * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)
+    step = jnp.linalg.norm(jnp.diff(centre, axis=0), axis=-1)
+    step = jnp.concatenate([jnp.zeros_like(step[:1]), step]) * oncoming
+    n = states.shape[0]
+    t = jnp.arange(n)
+    window = (t[None, :] <= t[:, None]) & (t[None, :] >= t[:, None] - config.ddc_horizon_steps)
+    m = jnp.max(window.astype(step.dtype) @ step)
+    return jnp.where(m < config.ddc_compliance, 1.0, jnp.where(m < config.ddc_violation, 0.5, 0.0))
+
+
+def _proposal_metrics(scene: PDMScene, states: Float[Array, "41 11"], areas, config: PDMConfig):
+    """Every per-proposal quantity of one scene (EP normalisation happens outside)."""
+    multiple_lanes, non_drivable, oncoming, in_intersection = areas
+    nc, collision_time = no_at_fault_collision(scene, states, multiple_lanes | non_drivable, config)
+    ttc, ttc_time = time_to_collision(
+        scene, states, multiple_lanes | non_drivable | in_intersection, config
+    )
+    dac = 1.0 - jnp.any(non_drivable).astype(states.dtype)
+    h = states[:, 2]
+    centre = states[:, :2] + EGO_REAR_AXLE_TO_CENTER * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)
+    proj = project_onto_polyline(
+        centre[jnp.asarray([0, -1])], scene.centerline[:, :2], scene.centerline_mask
+    )
+    return {
+        "nc": nc,
+        "dac": dac,
+        "ddc": driving_direction_compliance(states, oncoming, config).astype(states.dtype),
+        "ttc": ttc,
+        "comfort": comfort_score(states),
+        "progress_raw": jnp.maximum(proj[1] - proj[0], 0.0),
+        "collision_time": collision_time,
+        "ttc_time": ttc_time,
+    }
+
+
+def _per_proposal(fn):
+    """vmap over proposals (scene shared), then over scenes."""
+    return jax.vmap(jax.vmap(fn, in_axes=(None, 0)), in_axes=(0, 0))
+
+
+def proposal_metrics(
+    scenes: PDMScene, states: Float[Array, "B N 41 11"], config: PDMConfig = PDMConfig()
+) -> dict[str, Float[Array, "B N"]]:
+    """Per-proposal nc, dac, ddc, ttc, comfort, progress_raw, collision_time, ttc_time.
+
+    With `config.polygons_per_window` smaller than the padding P, the ego areas come from the
+    bounding-box-culled test; if any window of any proposal meets more polygons than that,
+    the exact full test runs instead (one lax.cond for the whole batch), so the result never
+    depends on the setting.
+    """
+    n_poly = scenes.polygon_layer.shape[-1]
+    m = config.polygons_per_window
+    full = _per_proposal(ego_areas)
+    if m is not None and m < n_poly:
+        culled = _per_proposal(lambda sc, st: ego_areas_culled(sc, st, m, config.cull_windows))
+        areas, overflow = culled(scenes, states)
+        areas = lax.cond(jnp.any(overflow), lambda: full(scenes, states), lambda: areas)
+    else:
+        areas = full(scenes, states)
+    per_scene = jax.vmap(_proposal_metrics, in_axes=(None, 0, 0, None))
+    return jax.vmap(per_scene, in_axes=(0, 0, 0, None))(scenes, states, areas, config)
+
+
+def combine_scores(
+    candidate: dict[str, Float[Array, "B K"]],
+    reference: dict[str, Float[Array, "... B"]],
+    config: PDMConfig = PDMConfig(),
+) -> dict[str, Float[Array, "B K"]]:
+    """EP per (reference, candidate) pair and PDMS (README 4.4, EP).
+
+    w = raw * NC * DAC; m = max(w_ref, w_cand); EP = w / m if m > 5 m, else 1 (0 where
+    NC * DAC = 0). PDMS = NC * DAC * (5 EP + 5 TTC + 2 C + 0 DDC) / 12.
+    """
+    mult = candidate["nc"] * candidate["dac"]
+    weighted = candidate["progress_raw"] * mult
+    ref_weighted = reference["progress_raw"] * reference["nc"] * reference["dac"]
+    best = jnp.maximum(weighted, ref_weighted[:, None])
+    above = best > config.progress_threshold
+    ep = jnp.where(above, weighted / jnp.where(above, best, 1.0), jnp.where(mult == 0, 0.0, 1.0))
+    weights = (config.weight_progress, config.weight_ttc, config.weight_comfort)
+    weights += (config.weight_ddc,)
+    total = (
+        weights[0] * ep
+        + weights[1] * candidate["ttc"]
+        + weights[2] * candidate["comfort"]
+        + weights[3] * candidate["ddc"]
+    )
+    return {**candidate, "ep": ep, "pdms": mult * total / sum(weights)}
+
+
+def pdm_score_states(
+    scenes: PDMScene,
+    states: Float[Array, "B K 41 11"],
+    reference_states: Float[Array, "B 41 11"],
+    valid: Bool[Array, "B K"] | None = None,
+    config: PDMConfig = PDMConfig(),
+) -> PDMResult:
+    """Score already simulated candidate states beside the simulated reference."""
+    all_states = jnp.concatenate([reference_states[:, None], states], axis=1)
+    metrics = proposal_metrics(scenes, all_states, config)
+    reference = {k: v[:, 0] for k, v in metrics.items()}
+    candidate = {k: v[:, 1:] for k, v in metrics.items()}
+    scores = combine_scores(candidate, reference, config)
+    if valid is None:
+        valid = jnp.ones(states.shape[:2], bool)
+    out = {}
+    for name in ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "progress_raw"):
+        out[name] = jnp.where(valid, scores[name], 0.0)
+    for name in ("collision_time", "ttc_time"):
+        out[name] = jnp.where(valid, scores[name], jnp.inf)
+    return PDMResult(valid=valid, **out)
+
+
+def pdm_score(
+    scenes: PDMScene,
+    candidates: Float[Array, "B K 8 3"],
+    knot_times: Float[Array, "B 9"] | None = None,
+    query_times: Float[Array, "B 41"] | None = None,
+    config: PDMConfig = PDMConfig(),
+) -> PDMResult:
+    """NAVSIM v1.1 PDM score of K candidates per scene, (B, K) everywhere.
+
+    candidates: 8 poses (x, y, heading) at 0.5 .. 4 s in the rear-axle frame at t = 0, in the
+    scene's frame convention. Each candidate and `scenes.reference_poses` are simulated
+    (interpolation + LQR + bicycle) from `scenes.initial_state`, then scored; a candidate with
+    any non-finite pose scores 0 everywhere and has valid = False. knot_times / query_times
+    [us] default to the ideal 0.5 s / 0.1 s grid (see `interpolate_proposal`). Jit with
+    `jax.jit(pdm_score, static_argnames="config")`; all shapes are static.
+    """
+    if candidates.ndim != 4 or candidates.shape[-2:] != (8, 3):
+        raise ValueError(f"pdm_score: candidates must be (B, K, 8, 3), got {candidates.shape}")
+    valid = jnp.all(jnp.isfinite(candidates), axis=(-2, -1))
+    candidates = jnp.where(valid[..., None, None], candidates, 0.0)
+    poses = jnp.concatenate([scenes.reference_poses[:, None], candidates], axis=1)
+    init = scenes.initial_state[:, None]
+    kt = None if knot_times is None else knot_times[:, None]
+    qt = None if query_times is None else query_times[:, None]
+    all_states = simulate_trajectory(init, poses, kt, qt, config.tracker)
+    return pdm_score_states(scenes, all_states[:, 1:], all_states[:, 0], valid, config)
+
+
+def recentre(scene: PDMScene) -> tuple[PDMScene, Float[Array, "... 3"]]:
+    """Move a global-frame scene into the ego's rear-axle frame at t = 0.
+
+    Returns (scene in the ego frame, origin = the global ego pose). Do it in float64 before a
+    cast to float32: UTM-size coordinates have 0.06 m resolution in float32. Body-frame
+    quantities (ego velocities, accelerations) and `reference_poses` are unchanged; agent
+    velocities are rotated.
+    """
+    origin = scene.initial_state[..., :3]
+
+    def to_local(poses, extra_dims):
+        o = origin.reshape(origin.shape[:-1] + (1,) * extra_dims + (3,))
+        return global_to_local(poses, o)
+
+    def points_to_local(xy, extra_dims):
+        padded = jnp.concatenate([xy, jnp.zeros_like(xy[..., :1])], -1)
+        return to_local(padded, extra_dims)[..., :2]
+
+    box = scene.agent_box
+    box_local = jnp.concatenate([to_local(box[..., :3], 2), box[..., 3:]], -1)
+    rot_t = jnp.swapaxes(rotation(origin[..., 2]), -1, -2)
+    rot_t = rot_t.reshape(rot_t.shape[:-2] + (1, 1, 2, 2))
+    velocity = jnp.einsum("...ij,...j->...i", rot_t, scene.agent_velocity)
+    state = scene.initial_state.at[..., :3].set(0.0)
+    local = scene.replace(
+        initial_state=state,
+        polygon_vertices=points_to_local(scene.polygon_vertices, 2),
+        centerline=to_local(scene.centerline, 1),
+        agent_box=box_local,
+        agent_velocity=velocity,
+    )
+    return local, origin
+
+
+__all__ = [
+    "PDMConfig",
+    "PDMResult",
+    "combine_scores",
+    "driving_direction_compliance",
+    "ego_areas",
+    "ego_areas_culled",
+    "no_at_fault_collision",
+    "pdm_score",
+    "pdm_score_states",
+    "proposal_metrics",
+    "recentre",
+    "time_to_collision",
+]

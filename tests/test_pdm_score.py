@@ -1,0 +1,254 @@
+"""PDM score: parity with NAVSIM v1.1 on the 66 fixture scenes, and behaviour properties."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import load_fixture
+from pdm_oracle import _strip, fixture_scenes, navsim_times_us
+
+from cfjax.metrics import (
+    PDMScene,
+    ego_areas,
+    ego_areas_culled,
+    pdm_score,
+    pdm_score_states,
+    recentre,
+)
+
+SUB_SCORES = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "progress_raw")
+_FIXTURE_NAME = {"pdms": "score", "collision_time": "collision_time_idx"}
+_FIXTURE_NAME["ttc_time"] = "ttc_time_idx"
+_score = jax.jit(pdm_score)
+_score_states = jax.jit(pdm_score_states)
+
+
+def _scene(fields: dict) -> PDMScene:
+    return PDMScene(**{k: jnp.asarray(v) for k, v in fields.items() if not k.startswith("_")})
+
+
+@pytest.fixture(scope="module")
+def fixture():
+    d = load_fixture("navsim_pdm/scorer_scenes.npz")
+    with jax.enable_x64(True):
+        scenes = _scene(fixture_scenes(d)).validate()
+    return d, scenes
+
+
+def _assert_matches(result, d, proposal=1, float_atol=1e-9, times=True):
+    names = d["scene_name"]
+    for key in SUB_SCORES + (("collision_time", "ttc_time") if times else ()):
+        got = np.asarray(getattr(result, key))[:, 0]
+        want = d[_FIXTURE_NAME.get(key, key)][:, proposal]
+        tol = float_atol if key in ("ep", "pdms", "progress_raw") else 0.0
+        with np.errstate(invalid="ignore"):  # inf - inf for "no collision"
+            bad = ~((got == want) | (np.abs(got - want) <= tol))
+        assert not bad.any(), f"{key}: {list(names[bad])} got {got[bad]} want {want[bad]}"
+
+
+@pytest.mark.usefixtures("x64")
+def test_all_sub_scores_from_simulated_states(fixture):
+    d, scenes = fixture
+    states = jnp.asarray(d["simulated_states"])
+    result = _score_states(scenes, states[:, 1:], states[:, 0])
+    _assert_matches(result, d, float_atol=1e-9)
+    # The reference (PDM-Closed, index 0) scored as a candidate against itself.
+    as_candidate = _score_states(scenes, states[:, :1], states[:, 0])
+    for key in ("nc", "dac", "ddc", "ttc", "comfort", "progress_raw"):
+        np.testing.assert_allclose(as_candidate.__getattribute__(key)[:, 0], d[key][:, 0],
+                                   atol=1e-9, err_msg=key)  # fmt: skip
+
+
+@pytest.mark.usefixtures("x64")
+def test_ego_areas_every_step(fixture):
+    d, scenes = fixture
+    areas = jax.jit(jax.vmap(jax.vmap(ego_areas, in_axes=(None, 0))))(
+        scenes, jnp.asarray(d["simulated_states"])
+    )
+    for i in range(3):  # multiple_lanes, non_drivable, oncoming
+        np.testing.assert_array_equal(areas[i], d["ego_areas"][..., i])
+    # The bounding-box cull is exact where it does not overflow, and flags where it does.
+    culled, overflow = jax.jit(
+        jax.vmap(jax.vmap(lambda sc, st: ego_areas_culled(sc, st, 6), in_axes=(None, 0)))
+    )(scenes, jnp.asarray(d["simulated_states"]))
+    overflow = np.asarray(overflow)
+    assert overflow.any() and not overflow.all()
+    for i in range(4):
+        np.testing.assert_array_equal(
+            np.asarray(culled[i])[~overflow], np.asarray(areas[i])[~overflow]
+        )
+
+
+@pytest.mark.usefixtures("x64")
+def test_all_sub_scores_from_relative_poses(fixture):
+    d, scenes = fixture
+    knots, queries = navsim_times_us(d["t0_us"])
+    candidates = jnp.asarray(d["relative_poses"][:, 1:])
+    exact = _score(scenes, candidates, jnp.asarray(knots), jnp.asarray(queries))
+    _assert_matches(exact, d, float_atol=1e-8)
+    # Ideal 0.1 s grid: the sub-scores still match; progress moves by up to the 1.6e-4 m
+    # change of the simulated poses (README 4.1), and one first-collision step moves by one
+    # (scene agent_appears_late: the ego and a late agent touch by less than that).
+    k0 = jnp.broadcast_to(jnp.arange(9) * 500_000, knots.shape)
+    q0 = jnp.broadcast_to(jnp.arange(41) * 100_000, queries.shape)
+    ideal = _score(scenes, candidates, k0, q0)
+    _assert_matches(ideal, d, float_atol=1e-3, times=False)
+    for key in ("collision_time", "ttc_time"):
+        got, want = np.asarray(getattr(ideal, key))[:, 0], d[_FIXTURE_NAME[key]][:, 1]
+        np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
+        finite = np.isfinite(want)
+        assert np.abs(got[finite] - want[finite]).max() <= 1
+
+
+@pytest.mark.usefixtures("x64")
+def test_recentred_scene_scores_the_same(fixture):
+    d, scenes = fixture
+    states = jnp.asarray(d["simulated_states"])
+    local, origin = recentre(scenes)
+    np.testing.assert_allclose(origin, d["initial_state"][:, :3])
+    assert np.abs(np.asarray(local.initial_state[:, :3])).max() == 0.0
+    candidates = jnp.asarray(d["relative_poses"][:, 1:])
+    k0 = jnp.broadcast_to(jnp.arange(9) * 500_000, (len(d["t0_us"]), 9))
+    q0 = jnp.broadcast_to(jnp.arange(41) * 100_000, (len(d["t0_us"]), 41))
+    a = _score(scenes, candidates, k0, q0)  # shares the compile of the test above
+    b = _score(local, candidates, k0, q0)
+    for key in SUB_SCORES:
+        np.testing.assert_allclose(getattr(a, key), getattr(b, key), atol=1e-8, err_msg=key)
+    del states
+
+
+# ----------------------------------------------------------------------- properties
+W = 3.5
+
+
+def _road_scene(agents=(), v0=10.0, reference=None):
+    """Straight road along +x: ego lane and right lane on route, an oncoming lane on the left.
+
+    agents: (type, x, y, heading, vx, length, width) moving at constant velocity.
+    """
+    strips = [
+        (_strip(0.0, -60, 160, -1.5 * W, 0.5 * W, 2), 17, False),
+        (_strip(0.0, -60, 160, 0.5 * W, 1.5 * W, 2), 17, False),
+        (_strip(0.0, -60, 160, -0.5 * W, 0.5 * W, 2), 0, True),
+        (_strip(0.0, -60, 160, -1.5 * W, -0.5 * W, 2), 0, True),
+        (_strip(0.0, -60, 160, 0.5 * W, 1.5 * W, 2), 0, False),
+    ]
+    n_a = max(len(agents), 1)
+    t = 0.1 * np.arange(51)
+    box = np.zeros((n_a, 51, 5))
+    vel = np.zeros((n_a, 51, 2))
+    types = -np.ones(n_a, np.int32)
+    for i, (kind, x, y, h, vx, length, width) in enumerate(agents):
+        box[i, :, 0], box[i, :, 1], box[i, :, 2] = x + vx * t, y, h
+        box[i, :, 3], box[i, :, 4] = length, width
+        vel[i, :, 0], types[i] = vx, kind
+    init = np.zeros(11)
+    init[3] = v0
+    tt = 0.5 * np.arange(1, 9)
+    if reference is None:
+        reference = np.stack([v0 * tt, np.zeros(8), np.zeros(8)], -1)
+    return PDMScene(
+        initial_state=jnp.asarray(init)[None],
+        polygon_vertices=jnp.asarray(np.stack([s[0] for s in strips]))[None],
+        polygon_vertex_mask=jnp.ones((1, 5, 4), bool),
+        polygon_layer=jnp.asarray([[s[1] for s in strips]], jnp.int32),
+        polygon_on_route=jnp.asarray([[s[2] for s in strips]]),
+        centerline=jnp.asarray(np.stack([np.linspace(-60, 160, 221)] + [np.zeros(221)] * 2, -1))[
+            None
+        ],
+        centerline_mask=jnp.ones((1, 221), bool),
+        agent_box=jnp.asarray(box)[None],
+        agent_velocity=jnp.asarray(vel)[None],
+        agent_present=jnp.asarray(types >= 0)[None, :, None] & jnp.ones((1, n_a, 51), bool),
+        agent_type=jnp.asarray(types)[None],
+        agent_is_dynamic=jnp.asarray((types >= 0) & (types <= 2))[None],
+        reference_poses=jnp.asarray(reference)[None],
+    ).validate()
+
+
+def _straight(v, lateral=None):
+    t = 0.5 * np.arange(1, 9)
+    y = np.zeros(8) if lateral is None else lateral(t)
+    return np.stack([v * t, y, np.zeros(8)], -1)
+
+
+def _run(scene, *candidates):
+    """Score up to 3 candidates in float32, padded to 3 so that every test shares one compile."""
+    k = len(candidates)
+    padded = list(candidates) + [candidates[-1]] * (3 - k)
+    result = _score(scene, jnp.asarray(np.stack(padded), jnp.float32)[None])
+    return jax.tree.map(lambda x: x[:, :k], result)
+
+
+def test_straight_into_a_stopped_vehicle_is_nc_zero():
+    scene = _road_scene([(0, 25.0, 0.0, 0.0, 0.0, 4.6, 1.9)])
+    result = _run(scene, _straight(10.0))
+    assert float(result.nc[0, 0]) == 0.0 and float(result.pdms[0, 0]) == 0.0
+    assert float(result.ttc[0, 0]) == 0.0 and np.isfinite(float(result.collision_time[0, 0]))
+
+
+@pytest.mark.parametrize("kind", [3, 4, 5, 6])
+def test_static_object_collision_is_half(kind):
+    scene = _road_scene([(kind, 25.0, 0.0, 0.0, 0.0, 1.0, 1.0)])
+    result = _run(scene, _straight(10.0))
+    assert float(result.nc[0, 0]) == 0.5
+    # EP multiplies by NC: the reference hits the barrier too, so both progress ~40 m * 0.5.
+    assert 0.0 < float(result.pdms[0, 0]) < 0.5
+
+
+def test_rear_end_by_a_faster_follower_is_not_at_fault():
+    follower = (0, -14.0, 0.0, 0.0, 14.0, 4.6, 1.9)
+    scene = _road_scene([follower], v0=5.0)
+    result = _run(scene, _straight(5.0))
+    assert float(result.nc[0, 0]) == 1.0
+    # Control: the same vehicle as a StaticObject (always "stopped") is an at-fault 0, so the
+    # follower really reaches the ego.
+    static = scene.replace(agent_is_dynamic=jnp.zeros_like(scene.agent_is_dynamic))
+    assert float(_run(static, _straight(5.0)).nc[0, 0]) == 0.0
+
+
+def test_a_corner_over_the_edge_gives_dac_zero():
+    scene = _road_scene()
+    edge = 1.5 * W  # right road edge at y = -5.25
+    # Centre line of the box drifts to y = -(edge - 1.1485 + 0.3): only the right side is over.
+    drift = _straight(10.0, lambda t: -(edge - 1.1485 + 0.3) * np.clip(t / 3.0, 0, 1))
+    in_lane = _straight(10.0, lambda t: -W * np.clip(t / 3.0, 0, 1))  # into the right lane
+    result = _run(scene, drift, in_lane)
+    np.testing.assert_array_equal(result.dac[0], [0.0, 1.0])
+    assert float(result.pdms[0, 0]) == 0.0
+
+
+def test_standing_still_gets_ep_one_only_when_no_one_progresses():
+    still = np.zeros((8, 3))
+    nobody = _road_scene(v0=0.0, reference=still)
+    moving_ref = _road_scene(v0=0.0, reference=_straight(8.0))
+    a = _run(nobody, still)
+    b = _run(moving_ref, still)
+    assert float(a.ep[0, 0]) == 1.0 and float(a.progress_raw[0, 0]) < 5.0
+    assert float(b.ep[0, 0]) == 0.0
+
+
+def test_invalid_candidates_score_zero_and_do_not_touch_the_others():
+    scene = _road_scene([(0, 60.0, -W, 0.0, 8.0, 4.6, 1.9)])
+    good = _straight(10.0)
+    bad_nan = good.copy()
+    bad_nan[3, 1] = np.nan
+    bad_inf = good.copy()
+    bad_inf[7, 2] = np.inf
+    result = _run(scene, good, bad_nan, bad_inf)
+    alone = _run(scene, good)
+    np.testing.assert_array_equal(result.valid[0], [True, False, False])
+    for key in SUB_SCORES:
+        values = np.asarray(getattr(result, key))[0]
+        assert np.all(np.isfinite(values)), key
+        np.testing.assert_array_equal(values[1:], 0.0, err_msg=key)
+        np.testing.assert_allclose(values[0], np.asarray(getattr(alone, key))[0, 0], atol=1e-12)
+    assert float(result.pdms[0, 0]) > 0.9
+
+
+def test_pdm_score_rejects_bad_candidate_shapes():
+    scene = _road_scene()
+    with pytest.raises(ValueError, match="candidates must be"):
+        pdm_score(scene, jnp.zeros((1, 8, 3)))

@@ -1,0 +1,115 @@
+"""NAVSIM's interpolation + LQR tracker + bicycle: parity with the official code, properties."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import load_fixture
+from pdm_oracle import navsim_times_us
+
+from cfjax.metrics import tracker as T
+
+
+@pytest.fixture(scope="module")
+def cases():
+    return load_fixture("navsim_pdm/tracker_cases.npz")
+
+
+def _angle_err(a, b):
+    return np.abs(np.angle(np.exp(1j * (np.asarray(a) - np.asarray(b)))))
+
+
+def test_navsim_times_formula_matches_fixture(cases):
+    knots, queries = navsim_times_us(cases["t0_us"])
+    np.testing.assert_array_equal(knots, cases["knot_time_us"])
+    np.testing.assert_array_equal(queries, cases["query_time_us"])
+
+
+_interpolate = jax.jit(T.interpolate_proposal)
+_track = jax.jit(T.track_proposal)
+_simulate = jax.jit(T.simulate_trajectory)
+
+
+def _ideal_times(n):
+    knots, queries = T.ideal_times()
+    return jnp.broadcast_to(knots, (n, 9)), jnp.broadcast_to(queries, (n, 41))
+
+
+@pytest.mark.usefixtures("x64")
+def test_interpolation_parity_microsecond_and_ideal_times(cases):
+    init, rel = jnp.asarray(cases["initial_state"]), jnp.asarray(cases["relative_poses"])
+    prop = _interpolate(
+        init, rel, jnp.asarray(cases["knot_time_us"]), jnp.asarray(cases["query_time_us"])
+    )
+    want = cases["proposal_states"]
+    err = np.abs(np.asarray(prop) - want)
+    err[..., 2] = _angle_err(prop[..., 2], want[..., 2])
+    # 5e-10 m: float64 rounding at UTM-size coordinates (fixture README section 1).
+    assert err[..., :2].max() < 1e-9, err[..., :2].max()
+    assert err[..., 2:].max() < 1e-12, err[..., 2:].max()
+    ideal = _interpolate(init, rel, *_ideal_times(len(init)))
+    err = np.abs(np.asarray(ideal)[..., :2] - want[..., :2]).max()
+    assert err < 5e-5, err  # README 4.1: ideal times move poses by up to ~3e-5 m
+    # The default (no times) is the ideal grid.
+    default = T.interpolate_proposal(init[:2], rel[:2])
+    np.testing.assert_allclose(default, ideal[:2], rtol=0, atol=1e-9)
+
+
+@pytest.mark.usefixtures("x64")
+def test_profiles_commands_and_states_parity(cases):
+    prop = jnp.asarray(cases["proposal_states"])
+    v, k = jax.jit(T.fit_profiles)(prop)
+    np.testing.assert_allclose(v, cases["velocity_profile"], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(k, cases["curvature_profile"], rtol=0, atol=1e-10)
+    states, commands = _track(jnp.asarray(cases["initial_state"]), prop)
+    np.testing.assert_allclose(commands, cases["commands"], rtol=0, atol=1e-10)
+    err = np.abs(np.asarray(states) - cases["simulated_states"])
+    err[..., 2] = _angle_err(states[..., 2], cases["simulated_states"][..., 2])
+    assert err.max() < 1e-9, err.max()
+
+
+@pytest.mark.usefixtures("x64")
+def test_full_chain_from_relative_poses(cases):
+    init = jnp.asarray(cases["initial_state"])
+    rel = jnp.asarray(cases["relative_poses"])
+    want = cases["simulated_states"][..., :2]
+    exact = _simulate(
+        init, rel, jnp.asarray(cases["knot_time_us"]), jnp.asarray(cases["query_time_us"])
+    )
+    assert np.abs(np.asarray(exact)[..., :2] - want).max() < 1e-8
+    ideal = _simulate(init, rel, *_ideal_times(len(init)))
+    # README 4.1: ideal times move simulated poses by up to 1.6e-4 m.
+    assert np.abs(np.asarray(ideal)[..., :2] - want).max() < 1e-3
+
+
+@pytest.mark.usefixtures("x64")
+def test_true_jerk_penalty_is_a_different_fit(cases):
+    prop = jnp.asarray(cases["proposal_states"])
+    fit = jax.jit(T.fit_profiles, static_argnums=1)
+    v_jerk, _ = fit(prop, T.TrackerParams(true_jerk_penalty=True))
+    diff = np.abs(np.asarray(v_jerk) - cases["velocity_profile"]).max(-1)
+    assert diff.max() > 1e-3  # several m/s on extreme cases (README 5.1)
+
+
+def test_batched_float32_straight_line_and_standstill():
+    """(scene, candidate) rows are independent; constant speed is tracked; stopped stays put."""
+    v = jnp.array([10.0, 0.0, 5.0])
+    init = jnp.zeros((3, 1, 11)).at[..., 3].set(v[:, None])
+    t = 0.5 * jnp.arange(1, 9)
+    speed = jnp.stack([v, v, v + 2.0, v - 2.0], -1)[..., None]  # (3, 4, 1)
+    rel = jnp.stack([speed * t, 0.02 * speed * t**2, 0.01 * speed * t], -1)
+    rel = rel.at[:, 0, :, 1:].set(0.0)  # candidate 0: straight at the current speed
+    states = _simulate(init, rel)
+    assert states.shape == (3, 4, 41, 11) and states.dtype == jnp.float32
+    assert bool(jnp.all(jnp.isfinite(states)))
+    np.testing.assert_array_equal(states[:, :, 0], jnp.broadcast_to(init, (3, 4, 11)))
+    swapped = _simulate(init, rel[:, ::-1])
+    np.testing.assert_array_equal(swapped[:, ::-1], states)
+    straight = states[0, 0]
+    np.testing.assert_allclose(straight[:, 0], 10.0 * 0.1 * jnp.arange(41), atol=2e-2)
+    np.testing.assert_allclose(straight[:, 1:3], 0.0, atol=1e-4)
+    np.testing.assert_allclose(straight[:, 3], 10.0, atol=1e-2)
+    standstill = states[1, 0]  # v = 0 and all poses at the origin
+    np.testing.assert_allclose(standstill[:, :4], 0.0, atol=1e-6)
