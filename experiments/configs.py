@@ -39,7 +39,7 @@ def _paper() -> RunConfig:
             train_scenes=103288,
             test_scenes=12146,
         ),
-        model=ModelConfig(preset="paper", lora_rank=32, compute_dtype="bfloat16"),
+        model=ModelConfig(preset="paper", lora_rank=32),
         train=TrainConfig(
             stage1_steps=25 * 103288 // 64,
             stage2_steps=40 * 103288 // 64,

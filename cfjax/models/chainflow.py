@@ -43,7 +43,6 @@ class ChainFlowConfig:
     encoder_pretrained: the encoder's ViT holds pretrained weights, so stage I trains only its
         LoRA adapters (the paper); False trains the whole encoder in stage I, which is what a
         randomly initialised encoder (no weights can be downloaded here) needs.
-    compute_dtype: dtype of activations; parameters stay float32.
     """
 
     encoder: EncoderConfig = EncoderConfig()
@@ -54,7 +53,6 @@ class ChainFlowConfig:
     flow_context: Literal["vlm", "bev"] = "vlm"
     ddim_steps: int = 4
     encoder_pretrained: bool = True
-    compute_dtype: Literal["float32", "bfloat16"] = "float32"
 
     def __post_init__(self):
         d = self.encoder.d_model
@@ -160,8 +158,7 @@ class ChainFlow(nnx.Module):
             images = batch["bev"].transpose(0, 2, 3, 1)[:, None]
         else:
             raise KeyError("ChainFlow.encode_scene: batch needs 'bev' (B, C, H, W) or 'images'")
-        dtype = jnp.dtype(self.config.compute_dtype)
-        return self.encoder(images.astype(dtype)).astype(jnp.float32)
+        return self.encoder(images.astype(jnp.float32))
 
     def encode(self, batch: dict) -> tuple[Float[Array, "B N D"], Float[Array, "B 1 D"]]:
         """(scene tokens (B, N, D), ego token (B, 1, D)) of a batch."""

@@ -95,14 +95,13 @@ def model_config(m: ModelConfig, manifest: dict) -> cf.ChainFlowConfig:
         chain = dataclasses.replace(chain, num_refiner_layers=m.num_refiner_layers)
     if m.dit_blocks is not None:
         flow = dataclasses.replace(flow, num_blocks=m.dit_blocks)
-    flow = dataclasses.replace(flow, space=m.flow_space, use_proposal_tokens=m.use_proposal_tokens)
+    flow = dataclasses.replace(
+        flow, space=m.flow_space, use_proposal_tokens=m.use_proposal_tokens, remat=m.remat_dit
+    )
     enc = dataclasses.replace(enc, lora_rank=m.lora_rank)
     if m.d_model is not None and m.d_model != enc.d_model:
         raise ValueError("--model.d-model is set by the preset; choose --model.preset instead")
-    return dataclasses.replace(
-        cfg, encoder=enc, chain=chain, flow=flow, use_flow=m.use_flow,
-        compute_dtype=m.compute_dtype,
-    )  # fmt: skip
+    return dataclasses.replace(cfg, encoder=enc, chain=chain, flow=flow, use_flow=m.use_flow)
 
 
 # --- Evaluation ----------------------------------------------------------------------------

@@ -39,7 +39,6 @@ class ModelConfig:
     flow_space: Literal["residual", "trajectory"] = "residual"
     use_proposal_tokens: bool = False
     lora_rank: int = 8
-    compute_dtype: Literal["float32", "bfloat16"] = "float32"
     remat_dit: bool = False
 
 
