@@ -216,3 +216,83 @@ def write_examples(out_dir: str = "docs", seed: int = 0, max_scenes: int = 400) 
 
 if __name__ == "__main__":
     print("\n".join(write_examples()))
+
+
+# --- Helpers for the notebooks: trajectory families, sub-score grids, denoising steps ------
+
+SUBSCORE_LABELS = {
+    "nc": "NC",
+    "dac": "DAC",
+    "ttc": "TTC",
+    "ep": "EP",
+    "comfort": "C",
+    "ddc": "DDC",
+    "pdms": "PDMS",
+}
+
+
+def draw_trajectory_family(
+    ax, trajectories: np.ndarray, values: np.ndarray, cmap: str = "viridis", lw: float = 1.2
+):
+    """Draw trajectories (N, 8, 3) coloured by `values` (N,); returns the ScalarMappable for
+    a colorbar (`fig.colorbar(mappable, ax=ax)`)."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import Normalize
+
+    values = np.asarray(values, np.float64)
+    norm = Normalize(
+        values.min(), values.max() if values.max() > values.min() else values.min() + 1
+    )
+    colours = plt.get_cmap(cmap)(norm(values))
+    for traj, colour in zip(np.asarray(trajectories), colours):
+        _trajectory(ax, traj, colour, lw, ms=2.0, z=9)
+    return plt.cm.ScalarMappable(norm=norm, cmap=cmap)
+
+
+def draw_subscore_grid(
+    ax,
+    sizes: np.ndarray,
+    scores: dict,
+    names: tuple[str, ...] = ("nc", "dac", "ttc", "ep", "comfort", "pdms"),
+    xlabel: str = "perturbation size",
+    fmt: str = "{:g}",
+) -> None:
+    """A heat map of sub-scores (rows) against perturbation sizes (columns), values written
+    in the cells; `scores[name]` is (N,) in [0, 1] for the N sizes."""
+    grid = np.stack([np.asarray(scores[n], np.float64).reshape(-1) for n in names])
+    ax.imshow(grid, cmap="RdYlGn", vmin=0.0, vmax=1.0, aspect="auto", interpolation="nearest")
+    for (r, c), v in np.ndenumerate(grid):
+        ax.text(c, r, f"{v:.2f}".rstrip("0").rstrip(".") if v not in (0, 1) else f"{v:.0f}",
+                ha="center", va="center", fontsize=8)  # fmt: skip
+    ax.set_yticks(range(len(names)), [SUBSCORE_LABELS.get(n, n) for n in names])
+    ax.set_xticks(range(len(sizes)), [fmt.format(s) for s in np.asarray(sizes)], fontsize=7)
+    ax.set_xlabel(xlabel)
+    ax.axhline(len(names) - 1.5, color="k", lw=1.0)
+
+
+def draw_denoising_steps(
+    axes,
+    scene: dict,
+    proposals: np.ndarray,
+    steps: np.ndarray,
+    labels: list[str],
+    start: np.ndarray | None = None,
+    extent: tuple[float, float, float, float] | None = (-10.0, 50.0, -20.0, 20.0),
+) -> None:
+    """One panel per denoising step: the Chain's proposals (K, 8, 3) in grey and the
+    trajectories decoded from that step's sample (steps (N, K, 8, 3)) in cyan, titled by
+    `labels` (N,). `axes` holds N + 1 panels; the first shows `start` (K, 8, 3), e.g. the
+    decoded start noise, or the proposals alone when it is None."""
+    axes = list(np.asarray(axes).reshape(-1))
+    steps = np.asarray(steps)
+    if len(axes) != len(steps) + 1 or len(labels) != len(steps):
+        raise ValueError(
+            f"draw_denoising_steps: {len(axes)} axes and {len(labels)} labels for "
+            f"{len(steps)} steps (wanted N + 1 axes and N labels)"
+        )
+    panels = [(start, "start" if start is not None else "AR proposals")]
+    panels += list(zip(steps, labels))
+    for ax, (decoded, label) in zip(axes, panels):
+        draw_scene(ax, scene, proposals=proposals, candidates=decoded, extent=extent,
+                   title=False, show_reference=False)  # fmt: skip
+        ax.set_title(label, fontsize=8)
