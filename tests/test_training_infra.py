@@ -111,12 +111,15 @@ def test_run_folder_rules(tmp_path):
     run = tmp_path / "run"
     ck.prepare_run_folder(run, resume=False, overwrite=False)
     (run / "checkpoints" / "5").mkdir(parents=True)
-    with pytest.raises(ck.RunFolderExistsError, match=r"steps \[5\].*--resume.*--overwrite"):
+    with pytest.raises(ck.RunFolderExistsError, match=r"checkpoints: steps \[5\].*--resume"):
         ck.prepare_run_folder(run, resume=False, overwrite=False)
     ck.prepare_run_folder(run, resume=True, overwrite=False)
     assert (run / "checkpoints" / "5").exists()
     ck.prepare_run_folder(run, resume=False, overwrite=True)
     assert not (run / "checkpoints").exists()
+    (run / "stage2" / "checkpoints" / "7").mkdir(parents=True)
+    with pytest.raises(ck.RunFolderExistsError, match=r"stage2/checkpoints: steps \[7\]"):
+        ck.prepare_run_folder(run, resume=False, overwrite=False)
     with pytest.raises(ValueError, match="exclude"):
         ck.prepare_run_folder(run, resume=True, overwrite=True)
 

@@ -173,15 +173,20 @@ def prepare_run_folder(workdir: str | pathlib.Path, resume: bool, overwrite: boo
     workdir = pathlib.Path(workdir)
     if resume and overwrite:
         raise ValueError("--resume and --overwrite exclude each other")
-    ckpt = workdir / "checkpoints"
-    has_ckpt = ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())
-    if has_ckpt and overwrite:
+    # Checkpoints may sit in stage sub-folders (stage1/checkpoints, stage2/checkpoints).
+    found = {
+        str(c.relative_to(workdir)): sorted(int(p.name) for p in c.iterdir() if p.name.isdigit())
+        for c in (workdir.rglob("checkpoints") if workdir.is_dir() else [])
+        if c.is_dir()
+    }
+    found = {k: v for k, v in found.items() if v}
+    if found and overwrite:
         shutil.rmtree(workdir)
-    elif has_ckpt and not resume:
-        steps = sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())
+    elif found and not resume:
+        where = "; ".join(f"{k}: steps {v}" for k, v in sorted(found.items()))
         raise RunFolderExistsError(
-            f"{workdir} already has checkpoints at steps {steps}; pass --resume to continue "
-            "from the newest or --overwrite to start over"
+            f"{workdir} already has checkpoints ({where}); pass --resume to continue from the "
+            "newest or --overwrite to start over"
         )
     workdir.mkdir(parents=True, exist_ok=True)
     return workdir
