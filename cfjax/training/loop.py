@@ -12,7 +12,7 @@ import json
 import math
 import pathlib
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import jax
@@ -179,11 +179,3 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
         writer.close()
         ckpt.close()
     return StageResult(graphdef, state.params, state.frozen, step, final_metrics, rate)
-
-
-def batches_forever(make_epoch: Callable[[int], Iterator[Any]]) -> Iterator[Any]:
-    """Chain epochs of a finite iterator (epoch index passed for reseeding)."""
-    epoch = 0
-    while True:
-        yield from make_epoch(epoch)
-        epoch += 1
