@@ -90,3 +90,27 @@ def test_projection_matches_shapely_line_locate_point():
     want = np.array([ls.project(Point(*q)) for q in pts])
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-4)
     assert got.min() == 0.0 and np.isclose(got.max(), ls.length, atol=1e-4)
+
+
+def test_points_in_polygons_by_edges_equals_the_ring_version():
+    # The flat edge list (every edge, each tagged with its polygon slot, in shuffled order)
+    # gives the ring version's answer, boundary points included.
+    rng = np.random.default_rng(1)
+    n_poly, n_vert = 16, 12
+    verts = np.zeros((n_poly, n_vert, 2))
+    mask = np.zeros((n_poly, n_vert), bool)
+    for p in range(n_poly):
+        n = int(rng.integers(3, n_vert + 1))
+        v = _random_polygon(rng, n)
+        verts[p], verts[p, :n], mask[p, :n] = v[0], v, True
+    pts = rng.uniform(-9, 9, (300, 2))
+    pts[:16] = verts[np.arange(16), 0]  # on a vertex: outside
+    pts[16:32] = 0.5 * (verts[np.arange(16), 0] + verts[np.arange(16), 1])  # near an edge
+    edges = {k: np.asarray(v).reshape(-1) for k, v in G.polygon_edges(verts, mask).items()}
+    order = rng.permutation(n_poly * n_vert)
+    edges = {k: v[order] for k, v in edges.items()}
+    slot = (np.arange(n_poly * n_vert) // n_vert)[order]
+    got = jax.jit(G.points_in_polygons_by_edges, static_argnums=3)(pts, edges, slot, n_poly)
+    want = G.points_in_polygons(pts, verts, mask)
+    np.testing.assert_array_equal(got, want)
+    assert np.asarray(want).any() and not np.asarray(want[:16]).any()

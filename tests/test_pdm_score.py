@@ -10,6 +10,7 @@ from conftest import load_fixture
 from pdm_oracle import _strip, fixture_scenes, navsim_times_us
 
 from cfjax.metrics import (
+    PDMConfig,
     PDMScene,
     ego_areas,
     ego_areas_culled,
@@ -17,6 +18,7 @@ from cfjax.metrics import (
     pdm_score_states,
     recentre,
 )
+from cfjax.metrics.pdm import _first_hits
 
 SUB_SCORES = ("nc", "dac", "ddc", "ttc", "ep", "comfort", "pdms", "progress_raw")
 _FIXTURE_NAME = {"pdms": "score", "collision_time": "collision_time_idx"}
@@ -69,16 +71,54 @@ def test_ego_areas_every_step(fixture):
     )
     for i in range(3):  # multiple_lanes, non_drivable, oncoming
         np.testing.assert_array_equal(areas[i], d["ego_areas"][..., i])
-    # The bounding-box cull is exact where it does not overflow, and flags where it does.
-    culled, overflow = jax.jit(
-        jax.vmap(jax.vmap(lambda sc, st: ego_areas_culled(sc, st, 6), in_axes=(None, 0)))
-    )(scenes, jnp.asarray(d["simulated_states"]))
-    overflow = np.asarray(overflow)
-    assert overflow.any() and not overflow.all()
-    for i in range(4):
-        np.testing.assert_array_equal(
-            np.asarray(culled[i])[~overflow], np.asarray(areas[i])[~overflow]
-        )
+    # The polygon and edge culls are exact where they do not overflow, and flag where they do.
+    for polygons, edges in ((6, None), (16, 24)):
+        culled, overflow = jax.jit(
+            jax.vmap(
+                jax.vmap(
+                    lambda sc, st, m=polygons, e=edges: ego_areas_culled(sc, st, m, 4, e),
+                    in_axes=(None, 0),
+                )
+            )
+        )(scenes, jnp.asarray(d["simulated_states"]))
+        overflow = np.asarray(overflow)
+        assert overflow.any() and not overflow.all(), (polygons, edges)
+        for i in range(4):
+            np.testing.assert_array_equal(
+                np.asarray(culled[i])[~overflow], np.asarray(areas[i])[~overflow]
+            )
+
+
+@pytest.mark.usefixtures("x64")
+@pytest.mark.parametrize("polygons, edges", [(None, None), (6, None), (4, 8)])
+def test_cull_settings_never_change_the_scores(fixture, polygons, edges):
+    # Settings that overflow on some scenes fall back to the next exact test (lax.cond).
+    d, scenes = fixture
+    states = jnp.asarray(d["simulated_states"])
+    config = PDMConfig(polygons_per_window=polygons, edges_per_window=edges)
+    result = jax.jit(pdm_score_states, static_argnames="config")(
+        scenes, states[:, 1:], states[:, 0], config=config
+    )
+    _assert_matches(result, d, float_atol=1e-9)
+
+
+def test_first_contact_rule_equals_the_sticky_ignore_list():
+    # NAVSIM walks the contacts in order and ignores an agent after its first contact that
+    # does not count; `_first_hits` replaces that loop by "the first contact decides".
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        hits = rng.random((30, 5)) < 0.15
+        counts = rng.random((30, 5)) < 0.5
+        ignored, score, first = np.zeros(5, bool), 1.0, np.inf
+        for t in range(30):
+            active = hits[t] & ~ignored
+            if np.any(active & counts[t]):
+                score, first = 0.0, min(first, t)
+            ignored |= active & ~counts[t]
+        hit, t_hit = _first_hits(jnp.asarray(hits))
+        counted = np.asarray(hit) & counts[np.asarray(t_hit), np.arange(5)]
+        assert (0.0 if counted.any() else 1.0) == score
+        assert np.min(np.where(counted, np.asarray(t_hit), np.inf)) == first
 
 
 @pytest.mark.usefixtures("x64")

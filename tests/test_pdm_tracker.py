@@ -113,3 +113,37 @@ def test_batched_float32_straight_line_and_standstill():
     np.testing.assert_allclose(straight[:, 3], 10.0, atol=1e-2)
     standstill = states[1, 0]  # v = 0 and all poses at the origin
     np.testing.assert_allclose(standstill[:, :4], 0.0, atol=1e-6)
+
+
+def _dense_profiles(states, params=T.TrackerParams()):
+    """The fit as written in NAVSIM: dense normal equations over [v0, a] and [k0, kdot]."""
+    n, dt = 40, T.DT
+    integ = T._integrator(n)
+    x, y, h = states[:, 0], states[:, 1], states[:, 2]
+    psi, dh = h[:-1], np.angle(np.exp(1j * np.diff(h)))
+    a_v = np.concatenate([dt * np.cos(psi)[:, None] * integ, dt * np.sin(psi)[:, None] * integ])
+    lhs = a_v.T @ a_v + params.jerk_penalty * T._velocity_regulariser(params)
+    v = integ @ np.linalg.solve(lhs, a_v.T @ np.concatenate([np.diff(x), np.diff(y)]))
+    a_k = (v * dt)[:, None] * integ
+    q = np.full(n, params.curvature_rate_penalty)
+    q[0] = params.initial_curvature_penalty
+    kappa = integ @ np.linalg.solve(a_k.T @ a_k + np.diag(q), a_k.T @ dh)
+    return v, kappa
+
+
+@pytest.mark.usefixtures("x64")
+def test_structured_fit_equals_the_dense_normal_equations(cases):
+    # fit_profiles uses a constant velocity operator and a tridiagonal + Schur curvature solve;
+    # the dense textbook solve must agree, on the fixture proposals and on a standstill.
+    props = np.asarray(cases["proposal_states"])[:20]
+    still = np.zeros((1, 41, 11))
+    props = np.concatenate([props, still])
+    v, k = T.fit_profiles(jnp.asarray(props))
+    for i in range(len(props)):
+        v_ref, k_ref = _dense_profiles(props[i])
+        np.testing.assert_allclose(v[i], v_ref, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(k[i], k_ref, rtol=0, atol=1e-9)
+    # float32 stays finite and close where the profile constant mode is held only by 1e-10.
+    v32, k32 = T.fit_profiles(jnp.asarray(props, jnp.float32))
+    assert bool(jnp.all(jnp.isfinite(v32)) & jnp.all(jnp.isfinite(k32)))
+    np.testing.assert_allclose(k32[-1], 0.0, atol=1e-6)

@@ -15,7 +15,8 @@ from __future__ import annotations
 import functools
 
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jax import lax
+from jaxtyping import Array, Bool, Float, Int
 
 
 def _next_vertex(
@@ -25,6 +26,41 @@ def _next_vertex(
     rolled = jnp.roll(vertices, -1, axis=-2)
     rolled_mask = jnp.roll(mask, -1, axis=-1)
     return jnp.where(rolled_mask[..., None], rolled, vertices[..., :1, :])
+
+
+def polygon_edges(
+    vertices: Float[Array, "... P V 2"], vertex_mask: Bool[Array, "... P V"]
+) -> dict[str, Float[Array, "... P V"]]:
+    """Per-edge terms of padded rings: edge k runs from vertex k to vertex k + 1 (wrapping).
+
+    Keys: ax, ay (start), dx, dy (direction), x_lo, x_hi, y_lo, y_hi (bounding box), up
+    (+1 if dy > 0 else -1), valid (a real vertex starts the edge).
+    """
+    b = _next_vertex(vertices, vertex_mask)
+    ax, ay = vertices[..., 0], vertices[..., 1]
+    dx, dy = b[..., 0] - ax, b[..., 1] - ay
+    return {
+        "ax": ax,
+        "ay": ay,
+        "dx": dx,
+        "dy": dy,
+        "x_lo": jnp.minimum(ax, b[..., 0]),
+        "x_hi": jnp.maximum(ax, b[..., 0]),
+        "y_lo": jnp.minimum(ay, b[..., 1]),
+        "y_hi": jnp.maximum(ay, b[..., 1]),
+        "up": jnp.where(dy > 0, 1.0, -1.0).astype(vertices.dtype),
+        "valid": vertex_mask,
+    }
+
+
+def _crossings(px, py, e) -> tuple[Bool[Array, "..."], Bool[Array, "..."]]:
+    """(the +x ray from p crosses edge e, p lies on e), broadcasting p against e."""
+    cross = e["dx"] * (py - e["ay"]) - e["dy"] * (px - e["ax"])
+    y_lo = jnp.where(e["valid"], e["y_lo"], jnp.inf)  # padding edges match no y
+    in_y = py >= y_lo
+    crossing = in_y & (py < e["y_hi"]) & (cross * e["up"] > 0)
+    on_edge = (cross == 0) & in_y & (py <= e["y_hi"]) & (px >= e["x_lo"]) & (px <= e["x_hi"])
+    return crossing, on_edge
 
 
 def points_in_polygons(
@@ -40,23 +76,45 @@ def points_in_polygons(
     the edge's bounding box). Padded vertices contribute no edges. Per-edge terms are
     computed once per polygon; the per-(point, edge) work is one fused integer reduction.
     """
-    b = _next_vertex(vertices, vertex_mask)
-    ax, ay = vertices[..., 0], vertices[..., 1]
-    dx, dy = b[..., 0] - ax, b[..., 1] - ay
-    x_lo, x_hi = jnp.minimum(ax, b[..., 0]), jnp.maximum(ax, b[..., 0])
-    y_lo, y_hi = jnp.minimum(ay, b[..., 1]), jnp.maximum(ay, b[..., 1])
-    y_lo = jnp.where(vertex_mask, y_lo, jnp.inf)  # padding edges match no y
-    up = jnp.where(dy > 0, 1.0, -1.0).astype(vertices.dtype)
-    ax, ay, dx, dy, x_lo, x_hi, y_lo, y_hi, up = (
-        z[..., None, :, :] for z in (ax, ay, dx, dy, x_lo, x_hi, y_lo, y_hi, up)
-    )  # (..., 1, P, V)
+    e = {k: v[..., None, :, :] for k, v in polygon_edges(vertices, vertex_mask).items()}
     px, py = points[..., :, None, None, 0], points[..., :, None, None, 1]
-    cross = dx * (py - ay) - dy * (px - ax)
-    crossing = (py >= y_lo) & (py < y_hi) & (cross * up > 0)
-    on_edge = (cross == 0) & (py >= y_lo) & (py <= y_hi) & (px >= x_lo) & (px <= x_hi)
+    crossing, on_edge = _crossings(px, py, e)  # (..., N, P, V)
     # V < 2**16 edges per ring: the low bits count crossings, the high bits boundary hits.
     total = jnp.sum(crossing.astype(jnp.int32) + on_edge.astype(jnp.int32) * 65536, axis=-1)
     return (total % 2 == 1) & (total < 65536)
+
+
+def _parity_and_boundary(a, b):
+    """XOR on bits 0..15, OR on bits 16..31 (associative and commutative, identity 0)."""
+    return (((a ^ b) << 16) >> 16) | (((a | b) >> 16) << 16)
+
+
+def points_in_polygons_by_edges(
+    points: Float[Array, "... N 2"],
+    edges: dict[str, Float[Array, "... E"]],
+    slot: Int[Array, "... E"],
+    num_polygons: int,
+) -> Bool[Array, "... N M"]:
+    """`points_in_polygons` from a flat list of edges, each tagged with its polygon slot.
+
+    One reduction over the list computes every polygon's parity and boundary flag: an edge of
+    slot m contributes bit m when the ray crosses it and bit 16 + m when the point lies on it;
+    the reducer XORs the low 16 bits (crossing parity) and ORs the high 16 (boundary hit).
+    Equal to the ring version when the list holds every edge that can cross the points' rays
+    or touch them.
+    """
+    if num_polygons > 16:
+        raise ValueError(f"points_in_polygons_by_edges: at most 16 polygons, got {num_polygons}")
+    e = {k: v[..., None, :] for k, v in edges.items()}
+    px, py = points[..., :, None, 0], points[..., :, None, 1]
+    crossing, on_edge = _crossings(px, py, e)  # (..., N, E)
+    bit = jnp.left_shift(jnp.uint32(1), slot.astype(jnp.uint32))[..., None, :]
+    zero = jnp.uint32(0)
+    flags = jnp.where(crossing, bit, zero) | jnp.where(on_edge, bit << 16, zero)
+    flags = lax.reduce(flags, zero, _parity_and_boundary, (flags.ndim - 1,))
+    inside = flags & ~(flags >> 16)  # (..., N): odd crossings and no boundary hit
+    shifts = jnp.arange(num_polygons, dtype=jnp.uint32)
+    return (jnp.right_shift(inside[..., None], shifts) & 1) == 1
 
 
 def _edge_normals(quad: Float[Array, "... 4 2"]) -> list[tuple[Array, Array]]:

@@ -32,6 +32,8 @@ from cfjax.metrics.comfort import comfort_score
 from cfjax.metrics.geometry import (
     boxes_intersect,
     points_in_polygons,
+    points_in_polygons_by_edges,
+    polygon_edges,
     project_onto_polyline,
     segment_intersects_box,
 )
@@ -65,9 +67,11 @@ class PDMConfig:
     ahead_deg: float = 30.0
     behind_deg: float = 150.0
     static_collision_score: float = 0.5
-    # Performance only (results are exact either way): polygons tested per window of
-    # 41 / cull_windows steps after the bounding-box cull; None tests every polygon.
+    # Performance only (results are exact either way): per window of 41 / cull_windows steps,
+    # the polygons tested after the bounding-box cull and the edges tested after the edge
+    # cull (see `ego_areas_culled`); None tests every polygon / every edge of those.
     polygons_per_window: int | None = 16
+    edges_per_window: int | None = 96
     cull_windows: int = 4
 
 
@@ -154,16 +158,24 @@ def ego_areas(
 
 
 def ego_areas_culled(
-    scene: PDMScene, states: Float[Array, "T 11"], max_polygons: int, windows: int = 4
+    scene: PDMScene,
+    states: Float[Array, "T 11"],
+    max_polygons: int,
+    windows: int = 4,
+    max_edges: int | None = None,
 ):
-    """`ego_areas` testing only the polygons whose bounding box meets the proposal's.
+    """`ego_areas` testing only the polygons (and edges) that can matter for the proposal.
 
     The steps are split into `windows` consecutive windows; a window's box is the bounding
-    box of its ego boxes. All six points of a step lie in its window's box, and a point outside
-    a polygon's bounding box is not strictly inside the polygon, so the result is exact
-    whenever at most `max_polygons` polygons pass the test in every window. One gather per
-    window keeps the per-edge terms small (M x V, shared by the window's steps).
-    Returns (areas, overflow): overflow = some window met more than `max_polygons` polygons.
+    box of its points. A point outside a polygon's bounding box is not strictly inside it, so
+    only polygons whose box meets the window's are tested (at most `max_polygons`). With
+    `max_edges`, only their edges that can meet the +x crossing ray of some point of the
+    window are tested (at most `max_edges`): the edge's y range meets the window's, and its
+    x_max >= the window's x_min - `_EDGE_MARGIN` (why the margin: with float rounding a point
+    a few ulps right of an edge's line could still count a crossing; the error is below
+    1e-4 m for float32 coordinates under 200 m). Every other edge contributes no crossing and
+    no boundary hit, so the result is `ego_areas`' whenever nothing overflows.
+    Returns (areas, overflow): overflow = some window met more polygons or edges than allowed.
     """
     n = states.shape[0]
     per_window = -(-n // windows)
@@ -171,31 +183,61 @@ def ego_areas_culled(
     # Pad by repeating the last step so every window has the same length.
     pad = per_window * windows - n
     points = jnp.concatenate([points, jnp.repeat(points[-1:], pad, axis=0)], axis=0)
-    points = points.reshape(windows, per_window, 6, 2)
-    lo, hi = points.min(axis=(1, 2)), points.max(axis=(1, 2))  # (W, 2)
+    points = points.reshape(windows, per_window * 6, 2)
+    lo, hi = points.min(axis=1), points.max(axis=1)  # (W, 2)
     mask = scene.polygon_vertex_mask[..., None]
     p_lo = jnp.min(jnp.where(mask, scene.polygon_vertices, jnp.inf), axis=-2)  # (P, 2)
     p_hi = jnp.max(jnp.where(mask, scene.polygon_vertices, -jnp.inf), axis=-2)
     near = jnp.all(hi[:, None] >= p_lo, axis=-1) & jnp.all(lo[:, None] <= p_hi, axis=-1)
     near = near & (scene.polygon_layer >= 0)  # (W, P)
-    n_poly = scene.polygon_layer.shape[-1]
-    # top_k of (near, then lowest index): the near polygons first; unused slots take the
-    # empty polygon appended at index n_poly (no vertices, layer -1).
-    rank = near.astype(states.dtype) * 2.0 - jnp.arange(n_poly, dtype=states.dtype) / n_poly
-    value, pick = lax.top_k(rank, max_polygons)  # (W, M)
-    pick = jnp.where(value > 0, pick, n_poly)
+    pick, n_near = _first_true(near, max_polygons)  # (W, M), unused slots -> index P
+    overflow = jnp.any(n_near > max_polygons)
+    # The empty polygon appended at index P (no vertices, layer -1) fills unused slots.
     vertices = jnp.concatenate([scene.polygon_vertices, scene.polygon_vertices[:1]], axis=0)
     vmask = jnp.concatenate([scene.polygon_vertex_mask, jnp.zeros_like(mask[:1, :, 0])], axis=0)
     layer = jnp.concatenate([scene.polygon_layer, -jnp.ones_like(scene.polygon_layer[:1])])
     on_route = jnp.concatenate([scene.polygon_on_route, jnp.zeros_like(scene.polygon_on_route[:1])])
-    inside = points_in_polygons(points, vertices[pick][:, None], vmask[pick][:, None])
+    if max_edges is None:
+        inside = points_in_polygons(points, vertices[pick], vmask[pick])  # (W, 6 S, M)
+    else:
+        edges = polygon_edges(vertices[pick], vmask[pick])  # (W, M, V) each
+        n_vert = vertices.shape[1]
+        flat = {k: v.reshape(windows, max_polygons * n_vert) for k, v in edges.items()}
+        relevant = (
+            flat["valid"]
+            & (flat["y_lo"] <= hi[:, 1:])
+            & (flat["y_hi"] >= lo[:, 1:])
+            & (flat["x_hi"] >= lo[:, :1] - _EDGE_MARGIN)
+        )
+        edge_pick, n_edges = _first_true(relevant, max_edges)
+        overflow = overflow | jnp.any(n_edges > max_edges)
+        safe_pick = jnp.minimum(edge_pick, flat["valid"].shape[1] - 1)
+        chosen = {k: jnp.take_along_axis(v, safe_pick, axis=1) for k, v in flat.items()}
+        chosen["valid"] = chosen["valid"] & (edge_pick < flat["valid"].shape[1])
+        slot = safe_pick // n_vert  # (W, E)
+        inside = points_in_polygons_by_edges(points, chosen, slot, max_polygons)
     shape = (windows, per_window, max_polygons)
     layer = jnp.broadcast_to(layer[pick][:, None], shape).reshape(-1, max_polygons)
     on_route = jnp.broadcast_to(on_route[pick][:, None], shape).reshape(-1, max_polygons)
     inside = inside.reshape(windows * per_window, 6, max_polygons)
     areas = _areas_from_containment(inside, layer, on_route)
     areas = tuple(area[:n] for area in areas)
-    return areas, jnp.any(jnp.sum(near, axis=-1) > max_polygons)
+    return areas, overflow
+
+
+_EDGE_MARGIN = 1e-2  # m, see `ego_areas_culled`
+
+
+def _first_true(flags: Bool[Array, "W N"], k: int) -> tuple[Int[Array, "W k"], Int[Array, "... W"]]:
+    """Indices of the first k True entries per row (N where fewer), and the True count.
+
+    top_k of (flag, then lowest index): keeps the original order, which keeps a polygon's
+    edges together and is deterministic.
+    """
+    n = flags.shape[-1]
+    rank = flags.astype(jnp.float32) * 2.0 - jnp.arange(n, dtype=jnp.float32) / n
+    value, pick = lax.top_k(rank, k)
+    return jnp.where(value > 0, pick, n), jnp.sum(flags, axis=-1)
 
 
 def _agent_corners(scene: PDMScene) -> Float[Array, "A 51 4 2"]:
@@ -210,6 +252,19 @@ def _first_seen_speed(scene: PDMScene) -> Float[Array, "... A"]:
     return jnp.hypot(vel[..., 0], vel[..., 1])
 
 
+def _first_hits(hits: Bool[Array, "E A"]) -> tuple[Bool[Array, "... A"], Int[Array, "... A"]]:
+    """(any hit, index of the first hit) per agent over events in the official order.
+
+    Why no scan over events: the official sticky ignore list adds an agent after its first
+    not-at-fault (not-violating) contact, and an at-fault contact already set the score, so an
+    agent counts exactly when its first contact counts, at that contact's time.
+    """
+    n = hits.shape[0]
+    # A min over indices: XLA's CPU argmax (a variadic reduce) is several times slower.
+    first = jnp.min(jnp.where(hits, jnp.arange(n)[:, None], n), axis=0)
+    return first < n, jnp.minimum(first, n - 1)
+
+
 def no_at_fault_collision(
     scene: PDMScene,
     states: Float[Array, "41 11"],
@@ -221,7 +276,8 @@ def no_at_fault_collision(
     Types in order: stopped ego; stopped track (static class or first-seen speed <= 0.05);
     agent behind (> 150 deg from the rear axle); front bumper FL-FR meets the agent; lateral.
     At fault: stopped track, front, or lateral with `at_fault_lateral` (multiple lanes or
-    off-road). Not-at-fault contacts are ignored at later steps (lax.scan over 41 steps).
+    off-road). Not-at-fault contacts are ignored at later steps, so an agent counts when its
+    first contact is at fault (`_first_hits`).
     """
     n = states.shape[0]
     dtype = states.dtype
@@ -230,30 +286,26 @@ def no_at_fault_collision(
     present = jnp.swapaxes(scene.agent_present[:, :n], 0, 1) & scene.agent_valid  # (T, A)
     overlap = boxes_intersect(corners[:, None], agents) & present
 
-    ego_speed = jnp.hypot(states[:, 3], states[:, 4])
-    ego_stopped = (ego_speed <= config.collision_stopped_speed)[:, None]
+    hit, t_hit = _first_hits(overlap)
+    # The collision type is needed only at each agent's first contact.
+    agent = jnp.arange(t_hit.shape[0])
+    ego = states[t_hit]  # (A, 11)
+    ego_speed = jnp.hypot(ego[:, 3], ego[:, 4])
+    ego_stopped = ego_speed <= config.collision_stopped_speed
     track_stopped = (~scene.agent_is_dynamic) | (
         _first_seen_speed(scene) <= config.collision_stopped_speed
     )
-    centres = jnp.swapaxes(scene.agent_box[:, :n, :2], 0, 1)  # (T, A, 2)
-    behind = _relative_angle_deg(states[:, None, :3], centres) > config.behind_deg
-    front = segment_intersects_box(corners[:, None, 0], corners[:, None, 3], agents)
-    at_fault = ~ego_stopped & (track_stopped | (~behind & (front | at_fault_lateral[:, None])))
+    behind = _relative_angle_deg(ego[:, :3], scene.agent_box[agent, t_hit, :2]) > config.behind_deg
+    bumper = corners[t_hit]  # (A, 4, 2)
+    front = segment_intersects_box(bumper[:, 0], bumper[:, 3], agents[t_hit, agent])
+    lateral = at_fault_lateral[t_hit]
+    at_fault = ~ego_stopped & (track_stopped | (~behind & (front | lateral)))
     value = jnp.where(
         _isin(scene.agent_type, AGENT_TYPES), 0.0, config.static_collision_score
     ).astype(dtype)
-
-    def step(carry, inputs):
-        ignored, nc, first = carry
-        t, hit, fault = inputs
-        active = hit & ~ignored
-        faulty = active & fault
-        nc = jnp.minimum(nc, jnp.min(jnp.where(faulty, value, 1.0)))
-        first = jnp.where(jnp.any(faulty), jnp.minimum(first, t), first)
-        return (ignored | (active & ~fault), nc, first), None
-
-    init = (jnp.zeros_like(scene.agent_valid), jnp.ones((), dtype), jnp.asarray(jnp.inf, dtype))
-    (_, nc, first), _ = lax.scan(step, init, (jnp.arange(n, dtype=dtype), overlap, at_fault))
+    counted = hit & at_fault
+    nc = jnp.min(jnp.where(counted, value, 1.0))
+    first = jnp.min(jnp.where(counted, t_hit.astype(dtype), jnp.inf))
     return nc, first
 
 
@@ -270,7 +322,8 @@ def time_to_collision(
     ignore list. Violation if the agent's centroid at t + f is ahead (< 30 deg from the rear
     axle at t) or, where `risky_area` (multiple lanes, off-road, rear axle in an
     intersection), not behind (<= 150 deg); otherwise the agent is ignored from then on.
-    The sticky list is a lax.scan over the (t, f) pairs in the official order.
+    With the sticky list over the (t, f) pairs in the official order, an agent counts when
+    its first contact violates (`_first_hits`).
     """
     n = states.shape[0]
     dtype = states.dtype
@@ -287,26 +340,18 @@ def time_to_collision(
     overlap = boxes_intersect(ego[:, :, None], agents) & present  # (T, F, A)
     overlap = overlap & (speed >= config.ttc_stopped_speed)[:, None, None]
 
-    centres = jnp.moveaxis(scene.agent_box[:, obs_idx, :2], 0, 2)  # (T, F, A, 2)
-    angle = _relative_angle_deg(states[:, None, None, :3], centres)
+    n_f = future.shape[0]
+    hit, event = _first_hits(overlap.reshape(n * n_f, -1))
+    # Ahead / behind are needed only at each agent's first contact (t, f).
+    t_hit, f_hit = event // n_f, event % n_f
+    agent = jnp.arange(event.shape[0])
+    centre = scene.agent_box[agent, obs_idx[t_hit, f_hit], :2]  # (A, 2)
+    angle = _relative_angle_deg(states[t_hit, :3], centre)
     ahead = angle < config.ahead_deg
     behind = angle > config.behind_deg
-    violation = ahead | (risky_area[:, None, None] & ~behind)
-
-    def step(carry, inputs):
-        ignored, ttc, first = carry
-        t, hit, viol = inputs
-        active = hit & ~ignored
-        bad = jnp.any(active & viol)
-        ttc = jnp.where(bad, 0.0, ttc)
-        first = jnp.where(bad, jnp.minimum(first, t), first)
-        return (ignored | (active & ~viol), ttc, first), None
-
-    n_f = future.shape[0]
-    t_idx = jnp.repeat(jnp.arange(n, dtype=dtype), n_f)
-    xs = (t_idx, overlap.reshape(n * n_f, -1), violation.reshape(n * n_f, -1))
-    init = (jnp.zeros_like(scene.agent_valid), jnp.ones((), dtype), jnp.asarray(jnp.inf, dtype))
-    (_, ttc, first), _ = lax.scan(step, init, xs)
+    counted = hit & (ahead | (risky_area[t_hit] & ~behind))
+    ttc = 1.0 - jnp.any(counted).astype(dtype)
+    first = jnp.min(jnp.where(counted, t_hit.astype(dtype), jnp.inf))
     return ttc, first
 
 
@@ -364,22 +409,37 @@ def proposal_metrics(
 ) -> dict[str, Float[Array, "B N"]]:
     """Per-proposal nc, dac, ddc, ttc, comfort, progress_raw, collision_time, ttc_time.
 
-    With `config.polygons_per_window` smaller than the padding P, the ego areas come from the
-    bounding-box-culled test; if any window of any proposal meets more polygons than that,
-    the exact full test runs instead (one lax.cond for the whole batch), so the result never
-    depends on the setting.
+    The ego areas come from the cheapest exact test that does not overflow anywhere in the
+    batch (one lax.cond each, so the result never depends on the settings): the edge-culled
+    test (`config.edges_per_window`), else the polygon-culled one
+    (`config.polygons_per_window`), else every polygon.
     """
-    n_poly = scenes.polygon_layer.shape[-1]
-    m = config.polygons_per_window
-    full = _per_proposal(ego_areas)
-    if m is not None and m < n_poly:
-        culled = _per_proposal(lambda sc, st: ego_areas_culled(sc, st, m, config.cull_windows))
-        areas, overflow = culled(scenes, states)
-        areas = lax.cond(jnp.any(overflow), lambda: full(scenes, states), lambda: areas)
-    else:
-        areas = full(scenes, states)
+    areas = _ego_areas_batch(scenes, states, config)
     per_scene = jax.vmap(_proposal_metrics, in_axes=(None, 0, 0, None))
     return jax.vmap(per_scene, in_axes=(0, 0, 0, None))(scenes, states, areas, config)
+
+
+def _ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config: PDMConfig):
+    n_poly = scenes.polygon_layer.shape[-1]
+    m, e, w = config.polygons_per_window, config.edges_per_window, config.cull_windows
+
+    def full():
+        return _per_proposal(ego_areas)(scenes, states)
+
+    def culled(edges):
+        return _per_proposal(lambda sc, st: ego_areas_culled(sc, st, m, w, edges))(scenes, states)
+
+    def polygon_culled():
+        areas, overflow = culled(None)
+        return lax.cond(jnp.any(overflow), full, lambda: areas)
+
+    if m is None or m >= n_poly:
+        return full()
+    if e is None:
+        return polygon_culled()
+    # The fallbacks are computed inside lax.cond branches: only when needed.
+    areas, overflow = culled(e)
+    return lax.cond(jnp.any(overflow), polygon_culled, lambda: areas)
 
 
 def combine_scores(

@@ -12,9 +12,11 @@ Every function takes any number of leading batch dims (scene, candidate, ...).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jaxtyping import Array, Float
 
@@ -146,28 +148,43 @@ def interpolate_proposal(
     return out.at[..., 2].set(principal_value(heading))
 
 
-def _velocity_regulariser(params: TrackerParams, dtype) -> Float[Array, "40 40"]:
-    """R^T R of the velocity fit over x = [v0, a_0 .. a_38].
+def _velocity_regulariser(params: TrackerParams) -> np.ndarray:
+    """R^T R (40 x 40, float64) of the velocity fit over x = [v0, a_0 .. a_38].
 
     NAVSIM's batch code builds R (38 x 40) with R[r, 1 + r] = -1 and one +1 at R[37, 39]: a
     ridge on a_0 .. a_36 plus (a_38 - a_37)^2 (fixture README 5.1). The corrected variant is
     the first difference a_{r+1} - a_r for r = 0 .. 37.
     """
     n = NUM_STATES - 1
-    rows = jnp.arange(n - 2)
-    R = jnp.zeros((n - 2, n), dtype)
+    rows = np.arange(n - 2)
+    R = np.zeros((n - 2, n))
+    R[rows, rows + 1] = -1.0
     if params.true_jerk_penalty:
-        R = R.at[rows, rows + 1].set(-1.0).at[rows, rows + 2].set(1.0)
+        R[rows, rows + 2] = 1.0
     else:
-        R = R.at[rows, rows + 1].set(-1.0).at[n - 3, n - 1].set(1.0)
+        R[n - 3, n - 1] = 1.0
     return R.T @ R
 
 
-def _integrator(n: int, dtype) -> Float[Array, "n n"]:
+def _integrator(n: int) -> np.ndarray:
     """Columns [1, dt * (j < i)]: row i maps [x0, rate_0 .. rate_{n-2}] to x0 + dt sum_{j<i}."""
-    i = jnp.arange(n)[:, None]
-    j = jnp.arange(n)[None, :]
-    return jnp.where(j == 0, 1.0, jnp.where(j <= i, DT, 0.0)).astype(dtype)
+    i = np.arange(n)[:, None]
+    j = np.arange(n)[None, :]
+    return np.where(j == 0, 1.0, np.where(j <= i, DT, 0.0))
+
+
+@functools.cache
+def _velocity_operator(params: TrackerParams) -> np.ndarray:
+    """G (40 x 40, float64): velocity profile = G r, r_i = dt (cos psi_i dx_i + sin psi_i dy_i).
+
+    The velocity fit's normal matrix A^T A + jerk_penalty R^T R with rows
+    dt (cos psi_i, sin psi_i) integ[i] is dt^2 integ^T integ + jerk_penalty R^T R, since
+    cos^2 + sin^2 = 1: the same for every proposal, so it is inverted once, in float64.
+    """
+    n = NUM_STATES - 1
+    integ = _integrator(n)
+    lhs = DT**2 * integ.T @ integ + params.jerk_penalty * _velocity_regulariser(params)
+    return integ @ np.linalg.solve(lhs, integ.T)
 
 
 @jax.named_scope("fit_profiles")
@@ -177,8 +194,10 @@ def fit_profiles(
     """Regularised least-squares velocity and curvature profiles (README 4.2).
 
     Velocity: d_i ~ dt (cos psi_i, sin psi_i) (v0 + dt sum_{j<i} a_j), solve
-    (A^T A + jerk_penalty R^T R) x = A^T d. Curvature: dh_i ~ v_i dt (k0 + dt sum_{j<i} kdot_j),
-    solve (A^T A + diag(1e-10, 1e-2, ..)) x = A^T dh. Returns (v, kappa), 40 values each.
+    (A^T A + jerk_penalty R^T R) x = A^T d; A^T A is constant (`_velocity_operator`).
+    Curvature: dh_i ~ v_i dt (k0 + dt sum_{j<i} kdot_j), solve
+    (A^T A + diag(1e-10, 1e-2, ..)) x = A^T dh, rewritten as a tridiagonal system in the
+    profile itself (see the comment below). Returns (v, kappa), 40 values each.
     """
     dtype = proposal_states.dtype
     n = NUM_STATES - 1
@@ -186,28 +205,31 @@ def fit_profiles(
     dx, dy = jnp.diff(x, axis=-1), jnp.diff(y, axis=-1)
     dh = principal_value(jnp.diff(h, axis=-1))
     psi = h[..., :-1]
-    integ = _integrator(n, dtype)  # (40, 40): profile = integ @ unknowns
 
-    # Velocity fit: rows (i, x) and (i, y) of A are dt cos psi_i * integ[i], dt sin psi_i * ...
-    cos_r, sin_r = DT * jnp.cos(psi), DT * jnp.sin(psi)
-    a_cos = cos_r[..., :, None] * integ
-    a_sin = sin_r[..., :, None] * integ
-    ata = jnp.einsum("...ij,...ik->...jk", a_cos, a_cos) + jnp.einsum(
-        "...ij,...ik->...jk", a_sin, a_sin
-    )
-    aty = jnp.einsum("...ij,...i->...j", a_cos, dx) + jnp.einsum("...ij,...i->...j", a_sin, dy)
-    lhs = ata + params.jerk_penalty * _velocity_regulariser(params, dtype)
-    v_unknowns = jnp.linalg.solve(lhs, aty[..., None])[..., 0]
-    velocity = jnp.einsum("ij,...j->...i", integ, v_unknowns)
+    r = DT * (jnp.cos(psi) * dx + jnp.sin(psi) * dy)
+    velocity = jnp.einsum("ij,...j->...i", jnp.asarray(_velocity_operator(params), dtype), r)
 
-    # Curvature fit: A[i] = v_i dt * integ[i].
-    a_k = (velocity * DT)[..., :, None] * integ
-    q_diag = jnp.full((n,), params.curvature_rate_penalty, dtype)
-    q_diag = q_diag.at[0].set(params.initial_curvature_penalty)
-    lhs_k = jnp.einsum("...ij,...ik->...jk", a_k, a_k) + jnp.diag(q_diag)
-    rhs_k = jnp.einsum("...ij,...i->...j", a_k, dh)
-    k_unknowns = jnp.linalg.solve(lhs_k, rhs_k[..., None])[..., 0]
-    curvature = jnp.einsum("ij,...j->...i", integ, k_unknowns)
+    # Curvature, rewritten exactly: with u_i = kappa_i - k0 = dt sum_{j<i} kdot_j (u_0 = 0)
+    # the objective is sum_i (a_i (k0 + u_i) - dh_i)^2 + q0 k0^2 + lam sum_i (u_i - u_{i-1})^2,
+    # lam = q / dt^2. For fixed k0, u_1.. solves T u = a dh - a^2 k0 with the tridiagonal,
+    # well-conditioned T = diag(a^2) + lam Laplacian (u_0 = 0 as boundary), so
+    # u = p - k0 s with T p = a dh, T s = a^2; k0 then solves its scalar normal equation.
+    # Why not the profile kappa as unknowns (one tridiagonal system): its constant mode is
+    # held only by q0 = 1e-10 next to lam = 1, lost in float32 when the ego stands still.
+    a = velocity * DT
+    w, b = a * a, a * dh
+    lam = params.curvature_rate_penalty / DT**2
+    degree = jnp.full((n - 1,), 2.0, dtype).at[-1].set(1.0)
+    diag = w[..., 1:] + lam * degree
+    off = jnp.full(diag.shape, -lam, dtype)
+    lower, upper = off.at[..., 0].set(0.0), off.at[..., -1].set(0.0)
+    rhs = jnp.stack([b[..., 1:], w[..., 1:]], axis=-1)
+    sol = lax.linalg.tridiagonal_solve(lower, diag, upper, rhs)
+    p_, s_ = sol[..., 0], sol[..., 1]
+    num = jnp.sum(b, -1) - jnp.sum(w[..., 1:] * p_, -1)
+    den = jnp.sum(w, -1) + params.initial_curvature_penalty - jnp.sum(w[..., 1:] * s_, -1)
+    k0 = num / den
+    curvature = jnp.concatenate([k0[..., None], k0[..., None] + p_ - k0[..., None] * s_], -1)
     return velocity, curvature
 
 
