@@ -103,14 +103,16 @@ def test_points_in_polygons_by_edges_equals_the_ring_version():
         n = int(rng.integers(3, n_vert + 1))
         v = _random_polygon(rng, n)
         verts[p], verts[p, :n], mask[p, :n] = v[0], v, True
-    pts = rng.uniform(-9, 9, (300, 2))
+    verts = verts.astype(np.float32)
+    pts = rng.uniform(-9, 9, (300, 2)).astype(np.float32)
     pts[:16] = verts[np.arange(16), 0]  # on a vertex: outside
     pts[16:32] = 0.5 * (verts[np.arange(16), 0] + verts[np.arange(16), 1])  # near an edge
-    edges = {k: np.asarray(v).reshape(-1) for k, v in G.polygon_edges(verts, mask).items()}
+    edges = jax.jit(G.polygon_edges)(verts, mask)
+    edges = {k: np.asarray(v).reshape(-1) for k, v in edges.items()}
     order = rng.permutation(n_poly * n_vert)
     edges = {k: v[order] for k, v in edges.items()}
     slot = (np.arange(n_poly * n_vert) // n_vert)[order]
     got = jax.jit(G.points_in_polygons_by_edges, static_argnums=3)(pts, edges, slot, n_poly)
-    want = G.points_in_polygons(pts, verts, mask)
+    want = np.asarray(jax.jit(G.points_in_polygons)(pts, verts, mask))
     np.testing.assert_array_equal(got, want)
-    assert np.asarray(want).any() and not np.asarray(want[:16]).any()
+    assert want.any() and not want[np.arange(16), np.arange(16)].any()

@@ -178,6 +178,7 @@ def ego_areas_culled(
     Returns (areas, overflow): overflow = some window met more polygons or edges than allowed.
     """
     n = states.shape[0]
+    max_polygons = min(max_polygons, scene.polygon_layer.shape[-1])
     per_window = -(-n // windows)
     points = _ego_points(states)  # (T, 6, 2)
     # Pad by repeating the last step so every window has the same length.
@@ -202,6 +203,7 @@ def ego_areas_culled(
     else:
         edges = polygon_edges(vertices[pick], vmask[pick])  # (W, M, V) each
         n_vert = vertices.shape[1]
+        max_edges = min(max_edges, max_polygons * n_vert)
         flat = {k: v.reshape(windows, max_polygons * n_vert) for k, v in edges.items()}
         relevant = (
             flat["valid"]
@@ -433,10 +435,11 @@ def _ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config
         areas, overflow = culled(None)
         return lax.cond(jnp.any(overflow), full, lambda: areas)
 
-    if m is None or m >= n_poly:
+    if m is None:
         return full()
+    m = min(m, n_poly)
     if e is None:
-        return polygon_culled()
+        return polygon_culled() if m < n_poly else full()
     # The fallbacks are computed inside lax.cond branches: only when needed.
     areas, overflow = culled(e)
     return lax.cond(jnp.any(overflow), polygon_culled, lambda: areas)
