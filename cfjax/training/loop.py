@@ -78,9 +78,17 @@ class StageResult:
 
 
 class MetricWriter:
-    """Metrics to `metrics.jsonl` and TensorBoard event files in the run folder."""
+    """Metrics to `metrics.jsonl` and TensorBoard event files in the run folder.
 
-    def __init__(self, folder: pathlib.Path):
+    `enabled=False` writes nothing: in a multi-process run only process 0 writes, otherwise
+    every process appends the same rows to the shared metrics.jsonl (and adds its own event
+    file).
+    """
+
+    def __init__(self, folder: pathlib.Path, enabled: bool = True):
+        self.enabled = enabled
+        if not enabled:
+            return
         from tensorboardX import SummaryWriter
 
         folder.mkdir(parents=True, exist_ok=True)
@@ -88,6 +96,8 @@ class MetricWriter:
         self.tb = SummaryWriter(str(folder / "tensorboard"))
 
     def write(self, step: int, metrics: dict[str, float]) -> None:
+        if not self.enabled:
+            return
         self.jsonl.write(json.dumps({"step": step, **metrics}) + "\n")
         self.jsonl.flush()
         for k, v in metrics.items():
@@ -95,8 +105,9 @@ class MetricWriter:
         self.tb.flush()
 
     def close(self) -> None:
-        self.jsonl.close()
-        self.tb.close()
+        if self.enabled:
+            self.jsonl.close()
+            self.tb.close()
 
 
 def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
@@ -130,7 +141,8 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
         if restored.data_state:
             data.set_state(restored.data_state)
         start = restored.step
-    writer = MetricWriter(workdir)
+    lead = jax.process_index() == 0  # the one process that logs
+    writer = MetricWriter(workdir, enabled=lead)
 
     def save(step: int, metrics: dict[str, float] | None = None) -> None:
         params = nnx.merge_state(state.params, state.frozen)
@@ -141,7 +153,7 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
         total=spec.total_steps,
         initial=start,
         desc=spec.name,
-        disable=not spec.progress,
+        disable=not (spec.progress and lead),
         dynamic_ncols=True,
     )
     t_last, n_last, rate = time.perf_counter(), start, 0.0

@@ -1,0 +1,75 @@
+"""The real ChainFlow-VLA, both stages, on 1 device and on a (data 4, fsdp 2) mesh of 8 fake
+CPU devices: losses, every loss term and the updated parameters agree to float tolerance.
+
+Stage I trains the encoder's LoRA weights, the Chain and the scorer with online PDM targets
+(the ViT is frozen, and its patch embedding is split over fsdp); stage II starts from stage I
+(`chainflow.stage_two_init`) and trains everything with the Flow. Both go through
+`loop.run_stage` on the library's stage specs for the tiny model and world of
+`real_chainflow.py`, in two worker processes run side by side (one per mesh; 2 cores).
+Like the other real-model tests, the workers compile at XLA backend optimisation level 0
+(both meshes alike) to halve the compile time.
+Marked `multidevice` to run with the other mesh tests (`make test`'s second pytest process).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import real_chainflow as R
+
+pytestmark = [pytest.mark.multidevice, pytest.mark.slow]
+HERE = pathlib.Path(__file__).parent
+
+
+def _worker(tmp_path: pathlib.Path, which: str) -> subprocess.Popen:
+    env = dict(
+        os.environ,
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=str(HERE),
+        XLA_FLAGS="--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0 "
+        "--xla_llvm_disable_expensive_passes=true",
+    )
+    cmd = [sys.executable, str(HERE / "real_multidevice_worker.py"), str(tmp_path / "data")]
+    return subprocess.Popen(
+        cmd + [str(tmp_path / which), which],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def test_real_chainflow_eight_devices_equal_one_device(tmp_path):
+    R.make_dataset(tmp_path / "data")
+    procs = {which: _worker(tmp_path, which) for which in ("one", "eight")}
+    for p in procs.values():
+        out, _ = p.communicate(timeout=900)
+        assert p.returncode == 0, out[-4000:]
+    config = R.run_config(tmp_path / "data", tmp_path / "one", stage1=2, stage2=2)
+    for stage in (1, 2):
+        one = np.load(tmp_path / "one" / f"stage{stage}.npz")
+        eight = np.load(tmp_path / "eight" / f"stage{stage}.npz")
+        assert list(one["metric_names"]) == list(eight["metric_names"])
+        assert {"loss", "traj", "scorer", "grad_norm"} <= set(one["metric_names"])
+        if stage == 2:
+            assert {"diffusion", "refined_traj"} <= set(one["metric_names"])
+        assert one["metrics"].shape[0] == 2
+        # Measured: every metric (loss, its terms, grad norm) of both steps agrees to 3.0e-7
+        # relative (stage I: 1.9e-7); rtol leaves a 30x margin.
+        np.testing.assert_allclose(eight["metrics"], one["metrics"], rtol=1e-5)
+        paths = [str(p) for p in one["paths"]]
+        n = len(paths)
+        # Measured: parameters (values up to ~1) to 5.2e-7 absolute apart from the key biases
+        # (1.0e-4, see `real_chainflow.shift_invariant`); atol leaves a 20x margin.
+        R.assert_params_close(
+            [eight[f"p{j}"] for j in range(n)], [one[f"p{j}"] for j in range(n)], paths,
+            rtol=1e-5, atol=1e-5, lr_sum=R.lr_sum(config, 2),
+        )  # fmt: skip
+    # The patch embedding (2**14 weights, frozen in stage I) really is split over fsdp.
+    assert int(np.load(tmp_path / "eight" / "stage1.npz")["frozen_fsdp_split"]) >= 1
+    assert int(np.load(tmp_path / "one" / "stage1.npz")["frozen_fsdp_split"]) == 0
