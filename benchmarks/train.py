@@ -1,7 +1,10 @@
 """Train-step throughput on this machine: quickstart and paper model sizes, with and without
 the online PDM targets (so their cost is visible), and the memory peak.
 
-    JAX_PLATFORMS=cpu python benchmarks/train.py [--data data/synth] [--steps 5]
+    JAX_PLATFORMS=cpu python benchmarks/train.py [--data data/synth] [--steps 5] [--bf16]
+
+`--bf16` adds rows with bfloat16 compute (float32 parameters) for the quickstart model, next
+to their float32 twins (bfloat16 is meant for GPUs; XLA:CPU also compiles it more slowly).
 
 Batches come from the synthetic data set (generated into a temp folder if `--data` is
 missing). The paper-size model reads the same 64 x 64 BEV rasters (ViT-S/14 width and depth,
@@ -36,8 +39,17 @@ def _rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def bench(config, manifest, preset: str, stage: int, batch: int, online: bool, steps: int):
-    model = dataclasses.replace(config.model, preset=preset)
+def bench(
+    config,
+    manifest,
+    preset: str,
+    stage: int,
+    batch: int,
+    online: bool,
+    steps: int,
+    dtype: str = "float32",
+):
+    model = dataclasses.replace(config.model, preset=preset, compute_dtype=dtype)
     cfg = dataclasses.replace(
         config,
         model=model,
@@ -72,6 +84,7 @@ def bench(config, manifest, preset: str, stage: int, batch: int, online: bool, s
     med = float(np.median(times))
     return {
         "preset": preset,
+        "compute_dtype": dtype,
         "stage": stage,
         "batch": batch,
         "online_pdm_targets": online,
@@ -89,6 +102,8 @@ def main() -> None:
     ap.add_argument("--data", default="data/synth")
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--bf16", action="store_true", help="add bfloat16-compute rows (small)")
+    ap.add_argument("--out", default=str(RESULTS), help="where to write the JSON results")
     args = ap.parse_args()
     config = get_config("quickstart")
     data = pathlib.Path(args.data)
@@ -102,16 +117,18 @@ def main() -> None:
     )
     manifest = C.ensure_dataset(config.data)
     runs = [
-        ("small", 1, 16, True),
-        ("small", 1, 16, False),
-        ("small", 2, 16, True),
-        ("small", 2, 16, False),
+        ("small", 1, 16, True, "float32"),
+        ("small", 1, 16, False, "float32"),
+        ("small", 2, 16, True, "float32"),
+        ("small", 2, 16, False, "float32"),
     ]
+    if args.bf16:
+        runs += [("small", 1, 16, False, "bfloat16"), ("small", 2, 16, False, "bfloat16")]
     if not args.skip_paper:
-        runs += [("paper", 2, 2, True), ("paper", 2, 2, False)]
+        runs += [("paper", 2, 2, True, "float32"), ("paper", 2, 2, False, "float32")]
     rows = []
-    for preset, stage, batch, online in runs:
-        row = bench(config, manifest, preset, stage, batch, online, args.steps)
+    for preset, stage, batch, online, dtype in runs:
+        row = bench(config, manifest, preset, stage, batch, online, args.steps, dtype)
         rows.append(row)
         print(json.dumps(row), flush=True)
     # The cost of the online targets: step time with minus without, same preset and stage.
@@ -120,17 +137,18 @@ def main() -> None:
             twin = next(
                 x for x in rows
                 if x["preset"] == r["preset"] and x["stage"] == r["stage"]
-                and not x["online_pdm_targets"]
+                and x["compute_dtype"] == r["compute_dtype"] and not x["online_pdm_targets"]
             )  # fmt: skip
             r["pdm_targets_s"] = round(r["step_s_median"] - twin["step_s_median"], 4)
     head = (
-        f"{'preset':7} {'stage':>5} {'batch':>5} {'PDM tgt':>7} {'params':>11} {'compile s':>9} "
-        f"{'step s':>8} {'samples/s':>9} {'XLA temp MiB':>12} {'RSS MiB':>8}"
+        f"{'preset':7} {'dtype':8} {'stage':>5} {'batch':>5} {'PDM tgt':>7} {'params':>11} "
+        f"{'compile s':>9} {'step s':>8} {'samples/s':>9} {'XLA temp MiB':>12} {'RSS MiB':>8}"
     )
     print(head)
     for r in rows:
         print(
-            f"{r['preset']:7} {r['stage']:>5} {r['batch']:>5} {str(r['online_pdm_targets']):>7} "
+            f"{r['preset']:7} {r['compute_dtype']:8} {r['stage']:>5} {r['batch']:>5} "
+            f"{str(r['online_pdm_targets']):>7} "
             f"{r['trainable_params']:>11,} {r['compile_s']:>9.1f} {r['step_s_median']:>8.3f} "
             f"{r['samples_per_s']:>9.2f} {r['xla_temp_mib']:>12.1f} {r['host_rss_peak_mib']:>8.0f}"
         )
@@ -142,9 +160,10 @@ def main() -> None:
         "load_average": __import__("os").getloadavg(),
         "rows": rows,
     }
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(out, indent=2))
-    print(f"wrote {RESULTS}")
+    path = pathlib.Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=2))
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,10 @@ Euler steps x <- x + v_hat(x, floor(T i / N)) / N for i = 0 .. N-1, starting fro
 
 Evaluation noise is a pure function of (key, scene id): `scene_noise` folds the id into the key,
 so a scene gets the same noise in every run, batch position and device.
+
+Precision: the schedule and every update run in at least float32. A denoiser computing in
+bfloat16 has its prediction cast up before it enters the arithmetic (`_at_least_f32`), and the
+samplers carry the sample in at least float32.
 """
 
 from __future__ import annotations
@@ -42,6 +46,12 @@ NUM_TRAIN_TIMESTEPS = 1000
 MAX_SAMPLING_STEPS = 16  # the largest N the paper evaluates
 
 EpsFn = Callable[[Array, Array], Array]  # (x, timestep int32 scalar) -> prediction, x's shape
+
+
+def _at_least_f32(x: Array) -> Array:
+    """x in at least float32 (a bfloat16 model output -> float32; float32 / float64 as is)."""
+    x = jnp.asarray(x)
+    return x.astype(jnp.promote_types(x.dtype, jnp.float32))
 
 
 @struct.dataclass
@@ -123,6 +133,8 @@ def predict_x0(
     t: Int[Array, " B"],
 ) -> Float[Array, " B *rest"]:
     """x0_hat = (z_t - sqrt(1 - abar_t) eps_hat) / max(sqrt(abar_t), 1e-12), t per sample."""
+    z_t = _at_least_f32(z_t)
+    eps_hat = _at_least_f32(eps_hat).astype(z_t.dtype)
     abar = _per_sample(_abar(schedule, t).astype(z_t.dtype), z_t)
     return (z_t - jnp.sqrt(1.0 - abar) * eps_hat) / jnp.maximum(jnp.sqrt(abar), 1e-12)
 
@@ -165,7 +177,12 @@ def ddim_step(
     t: Int[Array, ""],
     t_prev: Int[Array, ""],
 ) -> tuple[Float[Array, "*shape"], Float[Array, "*shape"]]:
-    """One deterministic DDIM step (eta = 0) from t to t_prev. Returns (x_prev, x0_hat)."""
+    """One deterministic DDIM step (eta = 0) from t to t_prev. Returns (x_prev, x0_hat).
+
+    Runs in at least float32: a lower-precision x or eps_hat is cast up first.
+    """
+    x = _at_least_f32(x)
+    eps_hat = _at_least_f32(eps_hat).astype(x.dtype)
     abar = _abar(schedule, t).astype(x.dtype)
     abar_prev = _abar(schedule, t_prev).astype(x.dtype)
     x0_hat = (x - jnp.sqrt(1.0 - abar) * eps_hat) / jnp.sqrt(abar)
@@ -209,7 +226,7 @@ def ddim_sample(
     Args:
       eps_fn: (x, t) -> eps_hat with x's shape; t an int32 scalar shared by the whole batch.
         Vmap over modes and samples inside it (the Flow's `denoise` does).
-      x_T: initial noise, any shape.
+      x_T: initial noise, any shape; the sample is carried in at least float32.
       schedule: the train-time schedule.
       num_steps: N. A Python int gives a `lax.scan` of exactly N steps (one compilation per
         N, reverse-differentiable). With `max_steps`, N may be a traced int32 in
@@ -221,10 +238,11 @@ def ddim_sample(
       x_0, the final sample (x0_hat of the last step), shape of x_T; and the trace if asked.
     """
     T = schedule.num_train_timesteps
+    x_T = _at_least_f32(x_T)
 
     def one_step(x, i, n, ratio):
         t = (n - 1 - i) * ratio
-        eps_hat = eps_fn(x, t)
+        eps_hat = _at_least_f32(eps_fn(x, t)).astype(x.dtype)
         x_prev, x0_hat = ddim_step(schedule, x, eps_hat, t, t - ratio)
         return x_prev, (t, x, eps_hat, x0_hat, x_prev)
 
@@ -264,13 +282,15 @@ def flow_matching_sample(
 ) -> Float[Array, "*shape"]:
     """Euler integration of the learned velocity from t = 0 (noise) to t = 1 (data).
 
-    x <- x + (1/N) v_hat(x, floor(buckets * i / N)), i = 0 .. N-1, as a `lax.scan`.
+    x <- x + (1/N) v_hat(x, floor(buckets * i / N)), i = 0 .. N-1, as a `lax.scan`, with x
+    and v_hat in at least float32.
     """
     timesteps = flow_matching_timesteps(num_steps, num_timestep_buckets)
     dt = 1.0 / timesteps.shape[0]
+    x_noise = _at_least_f32(x_noise)
 
     def step(x, t):
-        return x + dt * velocity_fn(x, t), None
+        return x + dt * _at_least_f32(velocity_fn(x, t)).astype(x.dtype), None
 
     x1, _ = lax.scan(step, x_noise, jnp.asarray(timesteps))
     return x1

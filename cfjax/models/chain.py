@@ -11,7 +11,9 @@ proposals (B, K, P, 3). For t = 0 .. P-1, from s = (0, 0, 0) and v = v0:
     h   = LN(GRUCell(input=q, hidden=h))
 
 Time is a `lax.scan`; the K modes ride along as a batch axis. The scene keys / values are
-projected once, outside the scan.
+projected once, outside the scan. With a bfloat16 compute dtype the latent h, q and the
+attention run in bfloat16, while the kinematic state (s, v) and the controls u stay in
+float32: the rollout integrates P steps and would accumulate bfloat16 rounding.
 
 The multi-stage `Chain` (release `TrajectoryDecoder` without its diffusion decoder,
 fixture README section 7): tokens = ego_token + init_feature (K learned queries);
@@ -37,6 +39,10 @@ from cfjax.models.layers import (
     GRUCell,
     MultiheadAttention,
     TransformerBlock,
+    at_least_f32,
+    cast,
+    check_compute_dtype,
+    compute_dtype,
     gelu,
     layer_norm,
     linear,
@@ -58,6 +64,8 @@ class ChainConfig:
     kinematics: "unicycle" (the release: controls are (a, omega)) or "bicycle" (controls
       are (a, steering angle), clipped to +-max_steer, omega = 0.5 (v + v') tan(delta) / L,
       as `kinematics.rollout_bicycle_chain`).
+    dtype: compute dtype of the latent tokens and matmuls, "float32" or "bfloat16" (parameters,
+      poses, speeds and controls stay float32; `layers.compute_dtype`).
     """
 
     d_model: int = 256
@@ -75,8 +83,10 @@ class ChainConfig:
     kinematics: str = "unicycle"
     wheelbase: float = EGO_WHEELBASE
     max_steer: float = 1.0471975511965976  # pi / 3
+    dtype: str = "float32"
 
     def __post_init__(self):
+        check_compute_dtype(self.dtype, "ChainConfig")
         if self.kinematics not in ("unicycle", "bicycle"):
             raise ValueError(
                 f"ChainConfig.kinematics: got {self.kinematics!r}, wanted 'unicycle' or 'bicycle'"
@@ -93,6 +103,8 @@ class ARDecoderOutput:
     queries (B, K, P, D): q_t after the cross-attention + FFN block.
     hiddens (B, K, P, D): latent h after the GRU + LayerNorm at each step.
     state_embeds (B, K, P, D): StateEmbed(previous state) added at each step.
+    The (B, K, P, D) latents are in the compute dtype; poses, controls and speeds in at least
+    float32.
     """
 
     poses: Float[Array, "B K P 3"]
@@ -113,6 +125,7 @@ class ChainOutput:
     controls_list (S, B, K, P, 2): the clamped controls of every stage.
     mode_tokens (B, K, D): ego_token + init_feature, the input of AR_0 and of the refiner.
     refiner_tokens (R, B, K, D): the output of every refiner layer.
+    Proposals and controls are in at least float32, the tokens in the compute dtype.
     """
 
     proposal_list: Float[Array, "S B K P 3"]
@@ -142,10 +155,17 @@ def initial_speed(
 class StateEmbed(nnx.Module):
     """Linear(3 -> D) -> LayerNorm -> GELU -> Linear(D -> D) of [x s, y s, wrap(theta)]."""
 
-    def __init__(self, d_model: int, *, xy_scale: float = 1.0, rngs: nnx.Rngs):
-        self.fc1 = linear(3, d_model, rngs=rngs)
-        self.norm = layer_norm(d_model, rngs=rngs)
-        self.fc2 = linear(d_model, d_model, rngs=rngs)
+    def __init__(
+        self,
+        d_model: int,
+        *,
+        xy_scale: float = 1.0,
+        dtype: jnp.dtype | None = None,
+        rngs: nnx.Rngs,
+    ):
+        self.fc1 = linear(3, d_model, dtype=dtype, rngs=rngs)
+        self.norm = layer_norm(d_model, dtype=dtype, rngs=rngs)
+        self.fc2 = linear(d_model, d_model, dtype=dtype, rngs=rngs)
         self.xy_scale = xy_scale
 
     def __call__(self, pose: Float[Array, "... 3"]) -> Float[Array, "... D"]:
@@ -159,19 +179,20 @@ class ARDecoder(nnx.Module):
     def __init__(self, config: ChainConfig, *, rngs: nnx.Rngs):
         d = config.d_model
         self.config = config
-        self.time_mlp = MLP(d, d, d, activation=jax.nn.silu, rngs=rngs)
-        self.state_embed = StateEmbed(d, xy_scale=config.xy_scale, rngs=rngs)
+        dtype = self.dtype = compute_dtype(config.dtype)
+        self.time_mlp = MLP(d, d, d, activation=jax.nn.silu, dtype=dtype, rngs=rngs)
+        self.state_embed = StateEmbed(d, xy_scale=config.xy_scale, dtype=dtype, rngs=rngs)
         self.cross_attn = MultiheadAttention(
-            d, config.num_heads, dropout_rate=config.dropout_rate, rngs=rngs
+            d, config.num_heads, dropout_rate=config.dropout_rate, dtype=dtype, rngs=rngs
         )
-        self.cross_norm = layer_norm(d, rngs=rngs)
-        self.ffn = MLP(d, config.d_ffn, d, dropout_rate=config.dropout_rate, rngs=rngs)
-        self.ffn_norm = layer_norm(d, rngs=rngs)
-        self.hidden_update = GRUCell(d, d, rngs=rngs)
-        self.hidden_norm = layer_norm(d, rngs=rngs)
+        self.cross_norm = layer_norm(d, dtype=dtype, rngs=rngs)
+        self.ffn = MLP(d, config.d_ffn, d, dropout_rate=config.dropout_rate, dtype=dtype, rngs=rngs)
+        self.ffn_norm = layer_norm(d, dtype=dtype, rngs=rngs)
+        self.hidden_update = GRUCell(d, d, dtype=dtype, rngs=rngs)
+        self.hidden_norm = layer_norm(d, dtype=dtype, rngs=rngs)
         # Small control head: a near-zero (a, omega) at init lets the rollout start as
         # constant-speed straight driving at v0.
-        self.delta_head = MLP(d, d, 2, activation=gelu, rngs=rngs)
+        self.delta_head = MLP(d, d, 2, activation=gelu, dtype=dtype, rngs=rngs)
         gain = config.control_init_gain
         init = jax.nn.initializers.variance_scaling(gain**2, "fan_avg", "uniform")
         self.delta_head.fc2.kernel[...] = init(rngs.params(), (d, 2))
@@ -223,9 +244,13 @@ class ARDecoder(nnx.Module):
         # The K modes are the query axis: each mode attends to its sample's scene tokens
         # independently, and the keys / values are projected once for all steps.
         keys, values = self.cross_attn.project_kv(scene)
-        speed0 = initial_speed(ego_status, batch, mode_tokens.dtype)
+        # The latent h is the scan carry: it must enter in the compute dtype it leaves in.
+        mode_tokens = cast(mode_tokens, self.dtype)
+        # The kinematic state stays in at least float32 whatever the compute dtype.
+        state_dtype = jnp.promote_types(mode_tokens.dtype, jnp.float32)
+        speed0 = initial_speed(ego_status, batch, state_dtype)
         speed = jnp.broadcast_to(speed0[:, None], (batch, num_modes))
-        pose = jnp.zeros((batch, num_modes, 3), mode_tokens.dtype)
+        pose = jnp.zeros((batch, num_modes, 3), state_dtype)
         step_keys = None if dropout_key is None else jax.random.split(dropout_key, cfg.num_poses)
 
         def step(carry, xs):
@@ -236,7 +261,7 @@ class ARDecoder(nnx.Module):
             q = h + time_emb + state_emb
             q = self.cross_norm(q + self.cross_attn.attend(q, keys, values, scene_mask, key_attn))
             q = self.ffn_norm(q + self.ffn(q, key_ffn))
-            raw = self.delta_head(q)
+            raw = at_least_f32(self.delta_head(q))
             controls = jnp.clip(raw, -cfg.control_clamp, cfg.control_clamp)
             pose_next, speed_next = self.step(pose, speed, controls)
             h_next = self.hidden_norm(self.hidden_update(q, h))
@@ -254,12 +279,13 @@ class Chain(nnx.Module):
 
     def __init__(self, config: ChainConfig, *, rngs: nnx.Rngs):
         self.config = config
+        dtype = self.dtype = compute_dtype(config.dtype)
         self.init_feature = nnx.Param(
             jax.random.normal(rngs.params(), (config.num_modes, config.d_model))
         )
         self.trajectory_transformer = nnx.List(
             [
-                TransformerBlock(config.d_model, config.refiner_num_heads, rngs=rngs)
+                TransformerBlock(config.d_model, config.refiner_num_heads, dtype=dtype, rngs=rngs)
                 for _ in range(config.num_refiner_layers)
             ]
         )
@@ -286,7 +312,7 @@ class Chain(nnx.Module):
         """
         if ego_token.ndim == 2:
             ego_token = ego_token[:, None]
-        mode_tokens = ego_token + self.init_feature[...][None]
+        mode_tokens = cast(ego_token, self.dtype) + cast(self.init_feature[...], self.dtype)[None]
         keys = split_key(dropout_key, len(self.ar_decoders))
         stages = [self.ar_decoders[0](mode_tokens, scene, ego_status, scene_mask, keys[0])]
         tokens, refined = mode_tokens, []

@@ -11,6 +11,11 @@ The Flow's context is the frozen VLM hidden states (the paper) or, for Table 3's
 row, the BEV scene tokens themselves. Without the Flow (stage I, "Chain only") the candidates
 are the proposals. Public entry points are pure functions of (graphdef, state, batch):
 `plan`, `stage_one_loss`, `stage_two_loss`.
+
+Mixed precision: `ChainFlowConfig.dtype = "bfloat16"` runs the activations and matmuls of
+the encoder, Chain, Flow and scorer in bfloat16 over float32 parameters (so the optimiser
+state is float32 too). What leaves the model for the kinematics, the diffusion update, the
+losses and the PDM score is float32: proposals, candidates, eps_hat, logits and scores.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from cfjax.kinematics.datatypes import EGO_STATUS_DIM
 from cfjax.models.chain import Chain, ChainConfig, ChainOutput
 from cfjax.models.encoder import EgoEncoder, EncoderConfig, SceneEncoder, stage_one_trainable
 from cfjax.models.flow import Flow, FlowConfig, FlowContext
+from cfjax.models.layers import check_compute_dtype, compute_dtype
 from cfjax.models.scorer import Scorer, ScorerConfig, ScorerOutput
 
 EVAL_NOISE_SEED = 27  # the release seeds eval noise per scene with this base
@@ -43,6 +49,9 @@ class ChainFlowConfig:
     encoder_pretrained: the encoder's ViT holds pretrained weights, so stage I trains only its
         LoRA adapters (the paper); False trains the whole encoder in stage I, which is what a
         randomly initialised encoder (no weights can be downloaded here) needs.
+    dtype: compute dtype of the whole model, "float32" or "bfloat16" (parameters stay
+        float32). It is written into every part's config: the sub-configs' own `dtype`
+        fields always equal this one.
     """
 
     encoder: EncoderConfig = EncoderConfig()
@@ -53,8 +62,16 @@ class ChainFlowConfig:
     flow_context: Literal["vlm", "bev"] = "vlm"
     ddim_steps: int = 4
     encoder_pretrained: bool = True
+    dtype: str = "float32"
 
     def __post_init__(self):
+        check_compute_dtype(self.dtype, "ChainFlowConfig")
+        # One compute dtype for the whole model: set it on every part (frozen dataclass, so
+        # through object.__setattr__, as dataclasses documents for __post_init__).
+        for name in ("encoder", "chain", "flow", "scorer"):
+            part = getattr(self, name)
+            if part.dtype != self.dtype:
+                object.__setattr__(self, name, dataclasses.replace(part, dtype=self.dtype))
         d = self.encoder.d_model
         for name, part in (("chain", self.chain), ("flow", self.flow), ("scorer", self.scorer)):
             if part.d_model != d:
@@ -143,7 +160,9 @@ class ChainFlow(nnx.Module):
     def __init__(self, config: ChainFlowConfig, *, rngs: nnx.Rngs):
         self.config = config
         self.encoder = SceneEncoder(config.encoder, rngs=rngs)
-        self.ego_encoder = EgoEncoder(config.encoder.d_model, rngs=rngs)
+        self.ego_encoder = EgoEncoder(
+            config.encoder.d_model, dtype=compute_dtype(config.dtype), rngs=rngs
+        )
         self.chain = Chain(config.chain, rngs=rngs)
         self.flow = Flow(config.flow, rngs=rngs) if config.use_flow else None
         self.scorer = Scorer(config.scorer, rngs=rngs)

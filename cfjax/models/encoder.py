@@ -33,7 +33,16 @@ from flax import nnx
 from jaxtyping import Array, Float
 
 from cfjax.kinematics.datatypes import EGO_STATUS_DIM
-from cfjax.models.layers import MLP, TORCH_KERNEL_INIT, layer_norm, linear
+from cfjax.models.layers import (
+    MLP,
+    TORCH_KERNEL_INIT,
+    at_least_f32,
+    cast,
+    check_compute_dtype,
+    compute_dtype,
+    layer_norm,
+    linear,
+)
 
 # The ViT weights that a pretrained checkpoint provides, frozen in stage I except LoRA.
 FROZEN_IN_STAGE_ONE = nnx.All(nnx.Param, nnx.Not(nnx.LoRAParam), nnx.PathContains("backbone"))
@@ -49,6 +58,8 @@ class EncoderConfig:
     in_channels: 3 for images; the raster's channel count for BEV input.
     lora_rank: rank of the q / v adapters; 0 builds no LoRA.
     layerscale_init: initial LayerScale value (DINOv2 checkpoints store learned values).
+    dtype: compute dtype of activations and matmuls, "float32" or "bfloat16" (parameters
+      stay float32; `layers.compute_dtype`).
     """
 
     image_size: tuple[int, int] = (224, 224)
@@ -65,6 +76,10 @@ class EncoderConfig:
     lora_rank: int = 32
     layerscale_init: float = 1.0
     ln_eps: float = 1e-6
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        check_compute_dtype(self.dtype, "EncoderConfig")
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -84,17 +99,25 @@ class EncoderConfig:
 class ViTAttention(nnx.Module):
     """Self-attention with packed qkv (DINOv2 layout) and LoRA adapters on q and v."""
 
-    def __init__(self, width: int, num_heads: int, lora_rank: int, *, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        width: int,
+        num_heads: int,
+        lora_rank: int,
+        *,
+        dtype: jnp.dtype | None = None,
+        rngs: nnx.Rngs,
+    ):
         if width % num_heads:
             raise ValueError(f"ViTAttention: width {width} not divisible by {num_heads} heads")
         self.width, self.num_heads = width, num_heads
-        self.qkv = linear(width, 3 * width, rngs=rngs)
-        self.proj = linear(width, width, rngs=rngs)
+        self.qkv = linear(width, 3 * width, dtype=dtype, rngs=rngs)
+        self.proj = linear(width, width, dtype=dtype, rngs=rngs)
         if lora_rank > 0:
             # A ~ torch-style uniform, B = 0: the adapted model starts as the base model.
-            a_init = TORCH_KERNEL_INIT
-            self.lora_q = nnx.LoRA(width, lora_rank, width, a_initializer=a_init, rngs=rngs)
-            self.lora_v = nnx.LoRA(width, lora_rank, width, a_initializer=a_init, rngs=rngs)
+            kw = dict(a_initializer=TORCH_KERNEL_INIT, dtype=dtype, rngs=rngs)
+            self.lora_q = nnx.LoRA(width, lora_rank, width, **kw)
+            self.lora_v = nnx.LoRA(width, lora_rank, width, **kw)
         else:
             self.lora_q = self.lora_v = None
 
@@ -105,8 +128,10 @@ class ViTAttention(nnx.Module):
             v = v + self.lora_v(x)
         head = self.width // self.num_heads
         q, k, v = (t.reshape(t.shape[:-1] + (self.num_heads, head)) for t in (q, k, v))
-        logits = jnp.einsum("nqhd,nkhd->nhqk", q, k) / math.sqrt(head)
-        out = jnp.einsum("nhqk,nkhd->nqhd", jax.nn.softmax(logits, axis=-1), v)
+        # softmax in at least float32, then the weights back in the compute dtype
+        logits = at_least_f32(jnp.einsum("nqhd,nkhd->nhqk", q, k) / math.sqrt(head))
+        weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+        out = jnp.einsum("nhqk,nkhd->nqhd", weights, v)
         return self.proj(out.reshape(x.shape))
 
 
@@ -115,16 +140,18 @@ class ViTBlock(nnx.Module):
 
     def __init__(self, config: EncoderConfig, *, rngs: nnx.Rngs):
         w = config.width
-        self.norm1 = layer_norm(w, eps=config.ln_eps, rngs=rngs)
-        self.attn = ViTAttention(w, config.num_heads, config.lora_rank, rngs=rngs)
+        dtype = self.dtype = compute_dtype(config.dtype)
+        self.norm1 = layer_norm(w, eps=config.ln_eps, dtype=dtype, rngs=rngs)
+        self.attn = ViTAttention(w, config.num_heads, config.lora_rank, dtype=dtype, rngs=rngs)
         self.ls1 = nnx.Param(jnp.full((w,), config.layerscale_init))
-        self.norm2 = layer_norm(w, eps=config.ln_eps, rngs=rngs)
-        self.mlp = MLP(w, config.mlp_ratio * w, w, rngs=rngs)
+        self.norm2 = layer_norm(w, eps=config.ln_eps, dtype=dtype, rngs=rngs)
+        self.mlp = MLP(w, config.mlp_ratio * w, w, dtype=dtype, rngs=rngs)
         self.ls2 = nnx.Param(jnp.full((w,), config.layerscale_init))
 
     def __call__(self, x: Float[Array, "N L W"]) -> Float[Array, "N L W"]:
-        x = x + self.ls1[...] * self.attn(self.norm1(x))
-        return x + self.ls2[...] * self.mlp(self.norm2(x))
+        ls1, ls2 = (cast(ls[...], self.dtype) for ls in (self.ls1, self.ls2))
+        x = x + ls1 * self.attn(self.norm1(x))
+        return x + ls2 * self.mlp(self.norm2(x))
 
 
 class ViTBackbone(nnx.Module):
@@ -134,13 +161,14 @@ class ViTBackbone(nnx.Module):
         gh, gw = config.grid
         p, w = config.patch_size, config.width
         self.config = config
-        self.patch_embed = linear(p * p * config.in_channels, w, rngs=rngs)
+        dtype = self.dtype = compute_dtype(config.dtype)
+        self.patch_embed = linear(p * p * config.in_channels, w, dtype=dtype, rngs=rngs)
         init = jax.nn.initializers.normal(0.02)
         self.cls_token = nnx.Param(init(rngs.params(), (1, 1, w)))
         self.register_tokens = nnx.Param(init(rngs.params(), (1, config.num_registers, w)))
         self.pos_embed = nnx.Param(init(rngs.params(), (1, 1 + gh * gw, w)))
         self.blocks = nnx.List([ViTBlock(config, rngs=rngs) for _ in range(config.depth)])
-        self.norm = layer_norm(w, eps=config.ln_eps, rngs=rngs)
+        self.norm = layer_norm(w, eps=config.ln_eps, dtype=dtype, rngs=rngs)
 
     def patchify(self, images: Float[Array, "N H W C"]) -> Float[Array, "N n PPC"]:
         """Non-overlapping p x p patches, flattened in (row, column, channel) order."""
@@ -155,12 +183,14 @@ class ViTBackbone(nnx.Module):
         """Normalised output tokens [prefix (T) ; cls ; registers (R) ; patches (n)]."""
         n = images.shape[0]
         w = self.config.width
+        dtype = self.dtype
         patches = self.patch_embed(self.patchify(images))
-        cls = jnp.broadcast_to(self.cls_token[...], (n, 1, w))
-        pos = self.pos_embed[...]
+        cls = jnp.broadcast_to(cast(self.cls_token[...], dtype), (n, 1, w))
+        pos = cast(self.pos_embed[...], dtype)
         cls, patches = cls + pos[:, :1], patches + pos[:, 1:]
-        registers = jnp.broadcast_to(self.register_tokens[...], (n, self.config.num_registers, w))
-        x = jnp.concatenate([prefix, cls, registers, patches], axis=1)
+        registers = cast(self.register_tokens[...], dtype)
+        registers = jnp.broadcast_to(registers, (n, self.config.num_registers, w))
+        x = jnp.concatenate([cast(prefix, dtype), cls, registers, patches], axis=1)
         for block in self.blocks:
             x = block(x)
         return self.norm(x)
@@ -176,9 +206,11 @@ class SceneEncoder(nnx.Module):
         self.scene_tokens = nnx.Param(
             init(rngs.params(), (config.num_views, config.num_scene_tokens, config.width))
         )
-        self.scene_proj = linear(config.width, config.d_model, rngs=rngs)
+        dtype = compute_dtype(config.dtype)
+        self.scene_proj = linear(config.width, config.d_model, dtype=dtype, rngs=rngs)
 
     def __call__(self, images: Float[Array, "B V H W C"]) -> Float[Array, "B VT D"]:
+        """Scene tokens in the compute dtype (`EncoderConfig.dtype`)."""
         cfg = self.config
         want = (cfg.num_views, *cfg.image_size, cfg.in_channels)
         if images.ndim != 5 or tuple(images.shape[1:]) != want:
@@ -196,10 +228,11 @@ class SceneEncoder(nnx.Module):
 
 
 class EgoEncoder(nnx.Module):
-    """Ego token = Linear(11 -> D)(ego status) (release `hist_encoding`), shape (B, 1, D)."""
+    """Ego token = Linear(11 -> D)(ego status) (release `hist_encoding`), shape (B, 1, D),
+    in the compute dtype `dtype` (None: the parameters')."""
 
-    def __init__(self, d_model: int, *, rngs: nnx.Rngs):
-        self.proj = linear(EGO_STATUS_DIM, d_model, rngs=rngs)
+    def __init__(self, d_model: int, *, dtype: jnp.dtype | None = None, rngs: nnx.Rngs):
+        self.proj = linear(EGO_STATUS_DIM, d_model, dtype=dtype, rngs=rngs)
 
     def __call__(self, ego_status: Float[Array, "B 11"]) -> Float[Array, "B 1 D"]:
         if ego_status.shape[-1] != EGO_STATUS_DIM:

@@ -22,6 +22,11 @@ Unlike the release, the VLM padding mask is honoured in the mean-pool and in cro
 (`honour_vlm_mask`; off reproduces the release). The VLM keys and values depend only on the
 sample, so `encode_context` projects them once per sample and block; `denoise` reuses them for
 all K modes (vmapped) and all N denoising steps (scanned).
+
+With a bfloat16 compute dtype (`FlowConfig.dtype`) the tokens, modulations, context and matmuls
+run in bfloat16 over float32 parameters; the LayerNorm / RMSNorm statistics, the softmax and
+RoPE run in float32, and `denoise` returns its prediction in float32, so the diffusion
+arithmetic (`cfjax.diffusion`) and the losses stay in float32.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from cfjax import diffusion
 from cfjax.kinematics.datatypes import EGO_STATUS_DIM
+from cfjax.models.layers import at_least_f32, cast, check_compute_dtype, compute_dtype
 from cfjax.validation import ShapeChecker, check_fields
 
 EGO_FEATURE_START = 3  # the DiT's ego condition is ego_status[3:11] (velocity, accel, command)
@@ -68,6 +74,8 @@ class FlowConfig:
       num_train_timesteps: T of the diffusion schedule (and flow-matching time buckets).
       remat: rematerialise each DiT block in the backward pass (`jax.checkpoint`): activations of
         a block are recomputed instead of stored, trading compute for memory.
+      dtype: compute dtype of tokens and matmuls, "float32" or "bfloat16" (parameters stay
+        float32; `layers.compute_dtype`).
     """
 
     d_model: int = 256
@@ -82,8 +90,10 @@ class FlowConfig:
     delta_scale: float = 1.0
     num_train_timesteps: int = diffusion.NUM_TRAIN_TIMESTEPS
     remat: bool = False
+    dtype: str = "float32"
 
     def __post_init__(self):
+        check_compute_dtype(self.dtype, "FlowConfig")
         if self.d_model % self.num_heads:
             raise ValueError(f"d_model {self.d_model} not divisible by heads {self.num_heads}")
         if self.head_dim % 2:
@@ -153,16 +163,21 @@ def rope_tables(num_positions: int, head_dim: int) -> tuple[Array, Array]:
 
 
 def apply_rope(x: Float[Array, "H N hd"], cos: Array, sin: Array) -> Float[Array, "H N hd"]:
-    """Rotate-half (GPT-NeoX) RoPE: x cos + rotate_half(x) sin, rotate_half([a, b]) = [-b, a]."""
+    """Rotate-half (GPT-NeoX) RoPE: x cos + rotate_half(x) sin, rotate_half([a, b]) = [-b, a].
+
+    Computed in at least float32 (the tables' dtype), returned in x's dtype.
+    """
     a, b = jnp.split(x, 2, axis=-1)
-    return x * cos + jnp.concatenate([-b, a], axis=-1) * sin
+    return (x * cos + jnp.concatenate([-b, a], axis=-1) * sin).astype(x.dtype)
 
 
 def _layer_norm(x: Array, eps: float = DIT_NORM_EPS) -> Array:
-    """LayerNorm without affine parameters over the last axis."""
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
-    return (x - mean) * jax.lax.rsqrt(var + eps)
+    """LayerNorm without affine parameters over the last axis, statistics in at least float32,
+    returned in x's dtype."""
+    x32 = at_least_f32(x)
+    mean = jnp.mean(x32, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True)
+    return ((x32 - mean) * jax.lax.rsqrt(var + eps)).astype(x.dtype)
 
 
 def _modulate(x: Array, shift: Array, scale: Array) -> Array:
@@ -174,8 +189,11 @@ def _gelu(x: Array) -> Array:
     return jax.nn.gelu(x, approximate=False)  # torch.nn.GELU is exact (erf)
 
 
-def _affine_norm(features: int, rngs: nnx.Rngs) -> nnx.LayerNorm:
-    return nnx.LayerNorm(features, epsilon=AFFINE_NORM_EPS, use_fast_variance=False, rngs=rngs)
+def _affine_norm(features: int, rngs: nnx.Rngs, dtype: jnp.dtype | None = None) -> nnx.LayerNorm:
+    # nnx computes the statistics in at least float32 and returns `dtype`
+    return nnx.LayerNorm(
+        features, epsilon=AFFINE_NORM_EPS, use_fast_variance=False, dtype=dtype, rngs=rngs
+    )
 
 
 _zeros = nnx.initializers.zeros_init()
@@ -203,15 +221,17 @@ class DiTAttention(nnx.Module):
     Works on one sequence (no batch axis); the Flow vmaps it over modes and samples.
     """
 
-    def __init__(self, d_model: int, num_heads: int, *, rngs: nnx.Rngs):
+    def __init__(
+        self, d_model: int, num_heads: int, *, dtype: jnp.dtype | None = None, rngs: nnx.Rngs
+    ):
         self.num_heads = num_heads
         self.head_dim = d_model // num_heads
-        self.to_q = nnx.Linear(d_model, d_model, use_bias=False, rngs=rngs)
-        self.to_k = nnx.Linear(d_model, d_model, use_bias=False, rngs=rngs)
-        self.to_v = nnx.Linear(d_model, d_model, use_bias=False, rngs=rngs)
+        self.to_q = nnx.Linear(d_model, d_model, use_bias=False, dtype=dtype, rngs=rngs)
+        self.to_k = nnx.Linear(d_model, d_model, use_bias=False, dtype=dtype, rngs=rngs)
+        self.to_v = nnx.Linear(d_model, d_model, use_bias=False, dtype=dtype, rngs=rngs)
         self.q_norm = HeadRMSNorm(self.head_dim)
         self.k_norm = HeadRMSNorm(self.head_dim)
-        self.to_out = nnx.Linear(d_model, d_model, rngs=rngs)
+        self.to_out = nnx.Linear(d_model, d_model, dtype=dtype, rngs=rngs)
 
     def _heads(self, x: Float[Array, "N D"]) -> Float[Array, "H N hd"]:
         # head h takes the contiguous features h*hd .. (h+1)*hd - 1
@@ -238,10 +258,11 @@ class DiTAttention(nnx.Module):
         if keys is None:
             keys, values = self.project_kv(x)
             keys = apply_rope(keys, cos, sin)
-        logits = jnp.einsum("hnd,hld->hnl", q, keys) / math.sqrt(self.head_dim)
+        # softmax in at least float32, then the weights back in the compute dtype
+        logits = at_least_f32(jnp.einsum("hnd,hld->hnl", q, keys) / math.sqrt(self.head_dim))
         if mask is not None:
             logits = jnp.where(mask, logits, jnp.asarray(_MASKED, logits.dtype))
-        weights = jax.nn.softmax(logits, axis=-1)
+        weights = jax.nn.softmax(logits, axis=-1).astype(values.dtype)
         out = jnp.einsum("hnl,hld->hnd", weights, values)
         if mask is not None:
             out = out * jnp.any(mask).astype(out.dtype)  # no valid token: no contribution
@@ -253,14 +274,22 @@ class DiTBlock(nnx.Module):
 
     NUM_MODULATIONS = 9  # (shift, scale, gate) x (self, cross, ffn)
 
-    def __init__(self, d_model: int, num_heads: int, d_ffn: int, *, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        d_model: int,
+        num_heads: int,
+        d_ffn: int,
+        *,
+        dtype: jnp.dtype | None = None,
+        rngs: nnx.Rngs,
+    ):
         self.adaln = nnx.Linear(
-            d_model, self.NUM_MODULATIONS * d_model, kernel_init=_zeros, rngs=rngs
+            d_model, self.NUM_MODULATIONS * d_model, kernel_init=_zeros, dtype=dtype, rngs=rngs
         )
-        self.self_attn = DiTAttention(d_model, num_heads, rngs=rngs)
-        self.cross_attn = DiTAttention(d_model, num_heads, rngs=rngs)
-        self.ffn_in = nnx.Linear(d_model, d_ffn, rngs=rngs)
-        self.ffn_out = nnx.Linear(d_ffn, d_model, rngs=rngs)
+        self.self_attn = DiTAttention(d_model, num_heads, dtype=dtype, rngs=rngs)
+        self.cross_attn = DiTAttention(d_model, num_heads, dtype=dtype, rngs=rngs)
+        self.ffn_in = nnx.Linear(d_model, d_ffn, dtype=dtype, rngs=rngs)
+        self.ffn_out = nnx.Linear(d_ffn, d_model, dtype=dtype, rngs=rngs)
 
     def modulation(self, cond: Float[Array, " D"]) -> Float[Array, "9 D"]:
         """Rows shift1, scale1, gate1, shift2, scale2, gate2, shift3, scale3, gate3."""
@@ -286,16 +315,19 @@ class DiTBlock(nnx.Module):
 class ProposalEncoder(nnx.Module):
     """Proposal tokens p = LN_out(u + MLP(u)), u = Linear(3 -> D)(proposal) + waypoint_embed."""
 
-    def __init__(self, d_model: int, num_poses: int, *, rngs: nnx.Rngs):
+    def __init__(
+        self, d_model: int, num_poses: int, *, dtype: jnp.dtype | None = None, rngs: nnx.Rngs
+    ):
+        self.dtype = dtype
         self.waypoint_embed = nnx.Param(_embed_init(rngs.params(), (num_poses, d_model)))
-        self.proj = nnx.Linear(3, d_model, rngs=rngs)
-        self.mlp_norm = _affine_norm(d_model, rngs)
-        self.mlp_in = nnx.Linear(d_model, 4 * d_model, rngs=rngs)
-        self.mlp_out = nnx.Linear(4 * d_model, d_model, rngs=rngs)
-        self.out_norm = _affine_norm(d_model, rngs)
+        self.proj = nnx.Linear(3, d_model, dtype=dtype, rngs=rngs)
+        self.mlp_norm = _affine_norm(d_model, rngs, dtype)
+        self.mlp_in = nnx.Linear(d_model, 4 * d_model, dtype=dtype, rngs=rngs)
+        self.mlp_out = nnx.Linear(4 * d_model, d_model, dtype=dtype, rngs=rngs)
+        self.out_norm = _affine_norm(d_model, rngs, dtype)
 
     def __call__(self, proposal: Float[Array, "P 3"]) -> Float[Array, "P D"]:
-        u = self.proj(proposal) + self.waypoint_embed[: proposal.shape[0]]
+        u = self.proj(proposal) + cast(self.waypoint_embed[: proposal.shape[0]], self.dtype)
         return self.out_norm(u + self.mlp_out(jax.nn.silu(self.mlp_in(self.mlp_norm(u)))))
 
 
@@ -354,24 +386,32 @@ class Flow(nnx.Module):
     def __init__(self, config: FlowConfig, *, rngs: nnx.Rngs):
         cfg = self.config = config
         d = cfg.d_model
-        self.time_fc1 = nnx.Linear(d, 4 * d, rngs=rngs)
-        self.time_fc2 = nnx.Linear(4 * d, d, rngs=rngs)
-        self.ego_fc1 = nnx.Linear(EGO_STATUS_DIM - EGO_FEATURE_START, cfg.d_ffn, rngs=rngs)
-        self.ego_norm = _affine_norm(cfg.d_ffn, rngs)
-        self.ego_fc2 = nnx.Linear(cfg.d_ffn, d, rngs=rngs)
-        self.vlm_proj = nnx.Linear(cfg.vlm_dim, d, rngs=rngs)
-        self.action_proj = nnx.Linear(3, d, rngs=rngs)
-        self.action_fc1 = nnx.Linear(2 * d, d, rngs=rngs)
-        self.action_fc2 = nnx.Linear(d, d, rngs=rngs)
+        dtype = self.dtype = compute_dtype(cfg.dtype)
+
+        def dense(n_in, n_out, **kw):
+            return nnx.Linear(n_in, n_out, dtype=dtype, rngs=rngs, **kw)
+
+        self.time_fc1 = dense(d, 4 * d)
+        self.time_fc2 = dense(4 * d, d)
+        self.ego_fc1 = dense(EGO_STATUS_DIM - EGO_FEATURE_START, cfg.d_ffn)
+        self.ego_norm = _affine_norm(cfg.d_ffn, rngs, dtype)
+        self.ego_fc2 = dense(cfg.d_ffn, d)
+        self.vlm_proj = dense(cfg.vlm_dim, d)
+        self.action_proj = dense(3, d)
+        self.action_fc1 = dense(2 * d, d)
+        self.action_fc2 = dense(d, d)
         self.position_embedding = nnx.Param(_embed_init(rngs.params(), (cfg.num_poses, d)))
-        self.fusion = nnx.Linear(2 * d, d, rngs=rngs)
+        self.fusion = dense(2 * d, d)
         self.blocks = nnx.List(
-            [DiTBlock(d, cfg.num_heads, cfg.d_ffn, rngs=rngs) for _ in range(cfg.num_blocks)]
+            [
+                DiTBlock(d, cfg.num_heads, cfg.d_ffn, dtype=dtype, rngs=rngs)
+                for _ in range(cfg.num_blocks)
+            ]
         )
-        self.final_adaln = nnx.Linear(d, 2 * d, kernel_init=_zeros, rngs=rngs)
-        self.output = nnx.Linear(d, 3, kernel_init=_zeros, rngs=rngs)
+        self.final_adaln = dense(d, 2 * d, kernel_init=_zeros)
+        self.output = dense(d, 3, kernel_init=_zeros)
         if cfg.use_proposal_tokens:
-            self.proposal_encoder = ProposalEncoder(d, cfg.num_poses, rngs=rngs)
+            self.proposal_encoder = ProposalEncoder(d, cfg.num_poses, dtype=dtype, rngs=rngs)
             self.token_type_embed = nnx.Param(_embed_init(rngs.params(), (2, d)))
 
     # -- per-sample pieces ----------------------------------------------------------------
@@ -406,8 +446,11 @@ class Flow(nnx.Module):
                 raise ValueError(f"vlm_mask: got shape {vlm_mask.shape}, wanted {(b, length)}")
             mask = vlm_mask.astype(bool)
         tokens = self.vlm_proj(jax.lax.stop_gradient(vlm_hidden))
-        weight = mask.astype(tokens.dtype)[..., None]
-        pooled = jnp.sum(tokens * weight, 1) / jnp.maximum(jnp.sum(weight, 1), 1.0)
+        # the masked mean sums L tokens: accumulate in at least float32
+        tokens32 = at_least_f32(tokens)
+        weight = mask.astype(tokens32.dtype)[..., None]
+        pooled = jnp.sum(tokens32 * weight, 1) / jnp.maximum(jnp.sum(weight, 1), 1.0)
+        pooled = pooled.astype(tokens.dtype)
         kv = [jax.vmap(blk.cross_attn.project_kv)(tokens) for blk in self.blocks]
         return FlowContext(
             keys=tuple(k for k, _ in kv), values=tuple(v for _, v in kv), pooled=pooled, mask=mask
@@ -427,6 +470,8 @@ class Flow(nnx.Module):
 
         Vmapped over samples (condition, modulations, context computed once per sample) and
         over modes (the K modes share them). `proposals` is needed iff `use_proposal_tokens`.
+        Returned in at least float32 whatever the compute dtype (the sampler and the loss
+        work in float32).
         """
         cfg = self.config
         _check_last(noisy, 3, "noisy")
@@ -441,6 +486,8 @@ class Flow(nnx.Module):
             proposals = None
         mask = context.mask if cfg.honour_vlm_mask else None
         num_poses = cfg.num_poses
+        dtype = self.dtype
+        position = cast(self.position_embedding[:num_poses], dtype)
 
         def block_call(blk, x, mod, k, v, mask_b):
             if not cfg.remat:
@@ -462,14 +509,15 @@ class Flow(nnx.Module):
 
             def per_mode(z_k, prop_k):
                 action = self.action_proj(z_k)
-                joint = jnp.concatenate([action, jnp.broadcast_to(sin_t, action.shape)], -1)
+                sin_k = jnp.broadcast_to(sin_t, action.shape).astype(action.dtype)
+                joint = jnp.concatenate([action, sin_k], -1)
                 tok = self.action_fc2(jax.nn.silu(self.action_fc1(joint)))
-                tok = tok + self.position_embedding[:num_poses]
+                tok = tok + position
                 pooled = jnp.broadcast_to(ctx_b.pooled, tok.shape)
                 x = self.fusion(jnp.concatenate([tok, pooled], -1))
                 if prop_k is not None:
-                    types = self.token_type_embed[...]
-                    p_tok = self.proposal_encoder(prop_k) + self.position_embedding[:num_poses]
+                    types = cast(self.token_type_embed[...], dtype)
+                    p_tok = self.proposal_encoder(prop_k) + position
                     x = jnp.concatenate([x + types[0], p_tok + types[1]], axis=0)
                 for blk, mod, k, v in zip(self.blocks, mods, ctx_b.keys, ctx_b.values):
                     x = block_call(blk, x, mod, k, v, mask_b)
@@ -477,7 +525,7 @@ class Flow(nnx.Module):
 
             return jax.vmap(per_mode)(z_b, prop_b)
 
-        return jax.vmap(per_sample)(noisy, t, ego_status, context, mask, proposals)
+        return at_least_f32(jax.vmap(per_sample)(noisy, t, ego_status, context, mask, proposals))
 
     def __call__(
         self,

@@ -11,6 +11,13 @@ Conventions (fixture README, "Naming conventions"):
 
 Dropout is functional: every stochastic layer takes a `dropout_key` (a PRNG key, or None for
 evaluation), so modules hold no RNG state and can run inside `lax.scan`.
+
+Compute dtype: every module takes `dtype`, the dtype of its activations and matmuls (nnx's
+`dtype=`), None to compute in the dtype of the parameters and inputs (float32; float64 in
+the x64 parity tests). Parameters are always created in float32. With a lower-precision
+dtype (bfloat16) the softmax and LayerNorm statistics still run in at least float32
+(`at_least_f32`; nnx.LayerNorm computes its mean and variance in float32 by itself).
+Configs name the dtype as a string (`COMPUTE_DTYPES`); `compute_dtype` maps it to nnx's.
 """
 
 from __future__ import annotations
@@ -23,6 +30,36 @@ from flax import nnx
 from jaxtyping import Array, Bool, Float
 
 TORCH_LN_EPS = 1e-5
+
+# The compute dtypes a model config may name. "float32" means no casting at all: the model
+# computes in its parameters' dtype, exactly as before the option existed.
+COMPUTE_DTYPES = ("float32", "bfloat16")
+
+
+def check_compute_dtype(dtype: str, owner: str) -> None:
+    """Raise a ValueError naming `owner` unless `dtype` is one of `COMPUTE_DTYPES`."""
+    if dtype not in COMPUTE_DTYPES:
+        raise ValueError(
+            f"{owner}.dtype: got {dtype!r}, wanted one of {', '.join(map(repr, COMPUTE_DTYPES))}"
+        )
+
+
+def compute_dtype(dtype: str) -> jnp.dtype | None:
+    """nnx's `dtype=` for a config's compute dtype: None for "float32" (follow the
+    parameters and inputs), jnp.bfloat16 for "bfloat16"."""
+    check_compute_dtype(dtype, "compute_dtype")
+    return None if dtype == "float32" else jnp.dtype(dtype)
+
+
+def cast(x: Array, dtype: jnp.dtype | None) -> Array:
+    """x in the compute dtype; unchanged when `dtype` is None."""
+    return x if dtype is None else x.astype(dtype)
+
+
+def at_least_f32(x: Array) -> Array:
+    """x promoted to at least float32 (bfloat16 -> float32; float32 / float64 unchanged), for
+    numerically sensitive work: softmax, normalisation statistics, kinematics, losses."""
+    return x.astype(jnp.promote_types(x.dtype, jnp.float32))
 
 
 def gelu(x: Array) -> Array:
@@ -57,23 +94,35 @@ def linear(
     rngs: nnx.Rngs,
     use_bias: bool = True,
     kernel_init=TORCH_KERNEL_INIT,
+    dtype: jnp.dtype | None = None,
 ) -> nnx.Linear:
-    """`nnx.Linear` with kernel (in, out), torch's default kernel init and a zero bias."""
+    """`nnx.Linear` with kernel (in, out), torch's default kernel init and a zero bias;
+    float32 parameters, `dtype` the compute dtype (None: the inputs' and parameters')."""
     return nnx.Linear(
-        in_features, out_features, use_bias=use_bias, kernel_init=kernel_init, rngs=rngs
-    )
+        in_features, out_features, use_bias=use_bias, kernel_init=kernel_init, dtype=dtype,
+        rngs=rngs,
+    )  # fmt: skip
 
 
 def layer_norm(
-    features: int, *, rngs: nnx.Rngs, eps: float = TORCH_LN_EPS, affine: bool = True
+    features: int,
+    *,
+    rngs: nnx.Rngs,
+    eps: float = TORCH_LN_EPS,
+    affine: bool = True,
+    dtype: jnp.dtype | None = None,
 ) -> nnx.LayerNorm:
-    """LayerNorm with torch numerics (two-pass variance); `affine=False` has no parameters."""
+    """LayerNorm with torch numerics (two-pass variance); `affine=False` has no parameters.
+
+    `dtype` is the output dtype; nnx computes the mean and variance in at least float32.
+    """
     return nnx.LayerNorm(
         features,
         epsilon=eps,
         use_bias=affine,
         use_scale=affine,
         use_fast_variance=False,
+        dtype=dtype,
         rngs=rngs,
     )
 
@@ -103,10 +152,11 @@ class MLP(nnx.Module):
         *,
         activation=gelu,
         dropout_rate: float = 0.0,
+        dtype: jnp.dtype | None = None,
         rngs: nnx.Rngs,
     ):
-        self.fc1 = linear(in_features, hidden_features, rngs=rngs)
-        self.fc2 = linear(hidden_features, out_features, rngs=rngs)
+        self.fc1 = linear(in_features, hidden_features, dtype=dtype, rngs=rngs)
+        self.fc2 = linear(hidden_features, out_features, dtype=dtype, rngs=rngs)
         self.activation = activation
         self.dropout_rate = dropout_rate
 
@@ -124,7 +174,15 @@ class MultiheadAttention(nnx.Module):
     scene tokens over the Chain's time steps) is projected once.
     """
 
-    def __init__(self, d_model: int, num_heads: int, *, dropout_rate: float = 0.0, rngs):
+    def __init__(
+        self,
+        d_model: int,
+        num_heads: int,
+        *,
+        dropout_rate: float = 0.0,
+        dtype: jnp.dtype | None = None,
+        rngs,
+    ):
         if d_model % num_heads:
             raise ValueError(
                 f"MultiheadAttention: d_model {d_model} not divisible by num_heads {num_heads}"
@@ -132,8 +190,9 @@ class MultiheadAttention(nnx.Module):
         self.d_model = d_model
         self.num_heads = num_heads
         self.dropout_rate = dropout_rate
-        self.in_proj = linear(d_model, 3 * d_model, rngs=rngs)
-        self.out_proj = linear(d_model, d_model, rngs=rngs)
+        self.dtype = dtype
+        self.in_proj = linear(d_model, 3 * d_model, dtype=dtype, rngs=rngs)
+        self.out_proj = linear(d_model, d_model, dtype=dtype, rngs=rngs)
 
     def _heads(self, x: Array) -> Array:
         return x.reshape(x.shape[:-1] + (self.num_heads, self.d_model // self.num_heads))
@@ -142,6 +201,7 @@ class MultiheadAttention(nnx.Module):
         d = self.d_model
         kernel = self.in_proj.kernel[...][:, part * d : (part + 1) * d]
         bias = self.in_proj.bias[...][part * d : (part + 1) * d]
+        x, kernel, bias = (cast(a, self.dtype) for a in (x, kernel, bias))
         return self._heads(x @ kernel + bias)
 
     def project_kv(
@@ -161,10 +221,12 @@ class MultiheadAttention(nnx.Module):
         """Attention of `query` over projected keys / values; `mask` True = attend."""
         q = self._project(query, 0)
         scale = 1.0 / math.sqrt(self.d_model // self.num_heads)
-        logits = jnp.einsum("...qhd,...khd->...hqk", q, keys) * scale
+        # softmax in at least float32, then the weights back in the compute dtype
+        logits = at_least_f32(jnp.einsum("...qhd,...khd->...hqk", q, keys) * scale)
         if mask is not None:
             logits = jnp.where(mask[..., None, None, :], logits, jnp.finfo(logits.dtype).min)
-        weights = dropout(jax.nn.softmax(logits, axis=-1), self.dropout_rate, dropout_key)
+        weights = jax.nn.softmax(logits, axis=-1).astype(values.dtype)
+        weights = dropout(weights, self.dropout_rate, dropout_key)
         out = jnp.einsum("...hqk,...khd->...qhd", weights, values)
         return self.out_proj(out.reshape(out.shape[:-2] + (self.d_model,)))
 
@@ -187,10 +249,17 @@ class GRUCell(nnx.Module):
     n = tanh(W_in x + b_in + r (W_hn h + b_hn)), h' = (1 - z) n + z h.
     """
 
-    def __init__(self, in_features: int, hidden_features: int, *, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        in_features: int,
+        hidden_features: int,
+        *,
+        dtype: jnp.dtype | None = None,
+        rngs: nnx.Rngs,
+    ):
         self.hidden_features = hidden_features
-        self.input_proj = linear(in_features, 3 * hidden_features, rngs=rngs)
-        self.hidden_proj = linear(hidden_features, 3 * hidden_features, rngs=rngs)
+        self.input_proj = linear(in_features, 3 * hidden_features, dtype=dtype, rngs=rngs)
+        self.hidden_proj = linear(hidden_features, 3 * hidden_features, dtype=dtype, rngs=rngs)
 
     def __call__(
         self, x: Float[Array, "... Din"], h: Float[Array, "... D"]
@@ -214,14 +283,22 @@ class TransformerBlock(nnx.Module):
     so they are not modelled.
     """
 
-    def __init__(self, d_model: int, num_heads: int, *, mlp_ratio: int = 4, rngs: nnx.Rngs):
-        self.self_attn_norm = layer_norm(d_model, rngs=rngs)
-        self.self_attn = MultiheadAttention(d_model, num_heads, rngs=rngs)
-        self.cross_attn_norm_q = layer_norm(d_model, rngs=rngs)
-        self.cross_attn_norm_kv = layer_norm(d_model, rngs=rngs)
-        self.cross_attn = MultiheadAttention(d_model, num_heads, rngs=rngs)
-        self.mlp_norm = layer_norm(d_model, rngs=rngs)
-        self.mlp = MLP(d_model, mlp_ratio * d_model, d_model, rngs=rngs)
+    def __init__(
+        self,
+        d_model: int,
+        num_heads: int,
+        *,
+        mlp_ratio: int = 4,
+        dtype: jnp.dtype | None = None,
+        rngs: nnx.Rngs,
+    ):
+        self.self_attn_norm = layer_norm(d_model, dtype=dtype, rngs=rngs)
+        self.self_attn = MultiheadAttention(d_model, num_heads, dtype=dtype, rngs=rngs)
+        self.cross_attn_norm_q = layer_norm(d_model, dtype=dtype, rngs=rngs)
+        self.cross_attn_norm_kv = layer_norm(d_model, dtype=dtype, rngs=rngs)
+        self.cross_attn = MultiheadAttention(d_model, num_heads, dtype=dtype, rngs=rngs)
+        self.mlp_norm = layer_norm(d_model, dtype=dtype, rngs=rngs)
+        self.mlp = MLP(d_model, mlp_ratio * d_model, d_model, dtype=dtype, rngs=rngs)
 
     def __call__(
         self,

@@ -28,7 +28,16 @@ from flax import nnx, struct
 from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
-from cfjax.models.layers import MLP, MultiheadAttention, TransformerBlock, layer_norm, linear
+from cfjax.models.layers import (
+    MLP,
+    MultiheadAttention,
+    TransformerBlock,
+    at_least_f32,
+    check_compute_dtype,
+    compute_dtype,
+    layer_norm,
+    linear,
+)
 
 # Head order of the release (`pred_score.*`), also the order of `ScorerOutput.logits`.
 HEAD_NAMES = (
@@ -62,6 +71,8 @@ class ScorerConfig:
     num_layers: `scorer_ref_num`.
     mode_attention / mode_attention_heads: `scorer_use_mode_cross_attention` and its heads.
     serial_vlm_context / vlm_dim: `scorer_use_serial_vlm_context` and the VLM hidden size.
+    dtype: compute dtype of the tokens and matmuls, "float32" or "bfloat16" (parameters stay
+      float32; the logits and the selection score are returned in float32).
     """
 
     d_model: int = 256
@@ -74,6 +85,10 @@ class ScorerConfig:
     serial_vlm_context: bool = False
     vlm_dim: int = 1536
     weights: SelectionWeights = SelectionWeights()
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        check_compute_dtype(self.dtype, "ScorerConfig")
 
 
 @struct.dataclass
@@ -120,11 +135,19 @@ class ModeAttention(nnx.Module):
     """Release `ModeCrossAttentionBlock` (self-attention over the K modes, pre-norm):
     x <- x + MHA(LN1(x)); x <- x + FFN(LN2(x)), FFN = Linear, GELU, Linear."""
 
-    def __init__(self, d_model: int, d_ffn: int, num_heads: int, *, rngs: nnx.Rngs):
-        self.norm1 = layer_norm(d_model, rngs=rngs)
-        self.attn = MultiheadAttention(d_model, num_heads, rngs=rngs)
-        self.norm2 = layer_norm(d_model, rngs=rngs)
-        self.ffn = MLP(d_model, d_ffn, d_model, rngs=rngs)
+    def __init__(
+        self,
+        d_model: int,
+        d_ffn: int,
+        num_heads: int,
+        *,
+        dtype: jnp.dtype | None = None,
+        rngs: nnx.Rngs,
+    ):
+        self.norm1 = layer_norm(d_model, dtype=dtype, rngs=rngs)
+        self.attn = MultiheadAttention(d_model, num_heads, dtype=dtype, rngs=rngs)
+        self.norm2 = layer_norm(d_model, dtype=dtype, rngs=rngs)
+        self.ffn = MLP(d_model, d_ffn, d_model, dtype=dtype, rngs=rngs)
 
     def __call__(self, x: Float[Array, "B K D"]) -> Float[Array, "B K D"]:
         x = x + self.attn(self.norm1(x))
@@ -137,20 +160,25 @@ class Scorer(nnx.Module):
     def __init__(self, config: ScorerConfig, *, rngs: nnx.Rngs):
         d, f = config.d_model, config.d_ffn
         self.config = config
-        self.pos_embed = MLP(3 * config.num_poses, f, d, activation=jax.nn.relu, rngs=rngs)
+        dtype = compute_dtype(config.dtype)
+        relu = jax.nn.relu
+        self.pos_embed = MLP(3 * config.num_poses, f, d, activation=relu, dtype=dtype, rngs=rngs)
         self.score_transformer = nnx.List(
-            [TransformerBlock(d, config.num_heads, rngs=rngs) for _ in range(config.num_layers)]
+            [
+                TransformerBlock(d, config.num_heads, dtype=dtype, rngs=rngs)
+                for _ in range(config.num_layers)
+            ]
         )
         self.heads = nnx.Dict(
-            {name: MLP(d, f, 1, activation=jax.nn.relu, rngs=rngs) for name in HEAD_NAMES}
+            {name: MLP(d, f, 1, activation=relu, dtype=dtype, rngs=rngs) for name in HEAD_NAMES}
         )
         self.mode_attention = (
-            ModeAttention(d, f, config.mode_attention_heads, rngs=rngs)
+            ModeAttention(d, f, config.mode_attention_heads, dtype=dtype, rngs=rngs)
             if config.mode_attention
             else None
         )
         self.vlm_projector = (
-            linear(config.vlm_dim, d, rngs=rngs) if config.serial_vlm_context else None
+            linear(config.vlm_dim, d, dtype=dtype, rngs=rngs) if config.serial_vlm_context else None
         )
 
     def _transformer(self, x, context, mask):
@@ -193,5 +221,7 @@ class Scorer(nnx.Module):
         if self.mode_attention is not None:
             x = self.mode_attention(x)
         logits = jnp.concatenate([self.heads[name](x) for name in HEAD_NAMES], axis=-1)
+        # log-sigmoid, the selection score and the BCE loss need float32, not bfloat16
+        logits = at_least_f32(logits)
         score = selection_score(logits, cfg.weights)
         return ScorerOutput(logits=logits, score=score, selected=jnp.argmax(score, axis=-1))

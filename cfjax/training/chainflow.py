@@ -101,7 +101,9 @@ def model_config(m: ModelConfig, manifest: dict) -> cf.ChainFlowConfig:
     enc = dataclasses.replace(enc, lora_rank=m.lora_rank)
     if m.d_model is not None and m.d_model != enc.d_model:
         raise ValueError("--model.d-model is set by the preset; choose --model.preset instead")
-    return dataclasses.replace(cfg, encoder=enc, chain=chain, flow=flow, use_flow=m.use_flow)
+    return dataclasses.replace(
+        cfg, encoder=enc, chain=chain, flow=flow, use_flow=m.use_flow, dtype=m.compute_dtype
+    )
 
 
 # --- Evaluation ----------------------------------------------------------------------------

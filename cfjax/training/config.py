@@ -8,6 +8,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+# as cfjax.models.layers.COMPUTE_DTYPES (kept here so that configs import without JAX)
+COMPUTE_DTYPES = ("float32", "bfloat16")
+
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
@@ -40,6 +43,17 @@ class ModelConfig:
     use_proposal_tokens: bool = False
     lora_rank: int = 8
     remat_dit: bool = False
+    # Activations and matmuls in bfloat16 over float32 parameters and optimiser state
+    # (--model.compute-dtype bfloat16); kinematics, diffusion update, losses and the PDM
+    # targets stay float32. Meant for GPUs; on a CPU measure first (benchmarks/train.py --bf16).
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
+
+    def __post_init__(self):
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(
+                f"ModelConfig.compute_dtype: got {self.compute_dtype!r}, wanted one of "
+                f"{', '.join(map(repr, COMPUTE_DTYPES))}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
