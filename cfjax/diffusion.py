@@ -139,6 +139,20 @@ def predict_x0(
     return (z_t - jnp.sqrt(1.0 - abar) * eps_hat) / jnp.maximum(jnp.sqrt(abar), 1e-12)
 
 
+def eps_from_x0(
+    schedule: DiffusionSchedule,
+    z_t: Float[Array, " B *rest"],
+    x0_hat: Float[Array, " B *rest"],
+    t: Int[Array, " B"],
+) -> Float[Array, " B *rest"]:
+    """eps_hat = (z_t - sqrt(abar_t) x0_hat) / max(sqrt(1 - abar_t), 1e-12): the noise a
+    sample-predicting model implies, so DDIM serves both parameterisations (t per sample)."""
+    z_t = _at_least_f32(z_t)
+    x0_hat = _at_least_f32(x0_hat).astype(z_t.dtype)
+    abar = _per_sample(_abar(schedule, t).astype(z_t.dtype), z_t)
+    return (z_t - jnp.sqrt(abar) * x0_hat) / jnp.maximum(jnp.sqrt(1.0 - abar), 1e-12)
+
+
 def sample_timesteps(
     key: PRNGKeyArray, batch: int, num_train_timesteps: int = NUM_TRAIN_TIMESTEPS
 ) -> Int[Array, " B"]:

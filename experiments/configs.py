@@ -21,9 +21,13 @@ from cfjax.training.config import DataConfig, EvalConfig, ModelConfig, RunConfig
 
 
 def _quickstart() -> RunConfig:
+    # The DiT predicts the clean residual (a departure from the release's eps prediction):
+    # at a few hundred stage-II steps eps prediction made every candidate worse (BUILD_NOTES,
+    # "The main job").
     return RunConfig(
         name="quickstart",
         description="CPU, synthetic world: stage I then stage II of the small model.",
+        model=ModelConfig(flow_prediction="sample"),
     )
 
 

@@ -12,6 +12,7 @@ import pytest
 from conftest import load_fixture
 from flax import nnx
 
+from cfjax import diffusion
 from cfjax.models.flow import (
     Flow,
     FlowConfig,
@@ -333,3 +334,43 @@ def test_gradient_matches_finite_differences(x64):
     for path, g in jax.tree_util.tree_leaves_with_path(grads):
         assert np.any(np.asarray(g) != 0.0), f"no gradient reaches {jax.tree_util.keystr(path)}"
     assert abs(float(fd - ad)) <= 1e-6 * (1.0 + abs(float(ad)))
+
+
+def _sample_and_train(flow, x, steps):
+    ctx = flow.encode_context(x["vlm"], None)
+    schedule = diffusion.scaled_linear_schedule(flow.config.num_train_timesteps)
+    out = flow.sample(x["proposals"], x["ego_status"], ctx, x["noisy"], steps, schedule)
+    gt = x["proposals"][:, 0] + 0.3
+    train = flow.train_forward(
+        gt, x["proposals"], x["ego_status"], ctx, x["noisy"], x["t"], schedule
+    )
+    return out, train
+
+
+def test_sample_prediction_starts_as_the_identity_and_trains_on_y0():
+    # Zero-initialised output: an eps model then blows the noise up through DDIM, a sample
+    # model returns the proposals unchanged.
+    cfg = FlowConfig(**{**SMALL.__dict__, "prediction": "sample"})
+    x = inputs(cfg)
+    init = jax.jit(lambda: nnx.state(Flow(cfg, rngs=nnx.Rngs(0))))()
+    flow = nnx.merge(nnx.graphdef(abstract(cfg)), init)
+    out, train = jax.jit(_sample_and_train, static_argnums=2)(flow, x, 4)
+    np.testing.assert_allclose(out, x["proposals"], atol=1e-5)
+    eps_init = nnx.merge(nnx.graphdef(abstract(SMALL)), init)
+    out_eps, _ = jax.jit(_sample_and_train, static_argnums=2)(eps_init, x, 4)
+    assert float(jnp.std(out_eps - x["proposals"])) > 5.0  # ~ std(x_T) / sqrt(abar_T)
+    # The loss pair is (y0_hat, y0); the implied eps reproduces y0_hat through predict_x0.
+    np.testing.assert_array_equal(train.denoiser_pred, train.x0_pred)
+    np.testing.assert_array_equal(train.denoiser_target, train.clean_sample)
+    schedule = diffusion.scaled_linear_schedule(cfg.num_train_timesteps)
+    back = diffusion.predict_x0(schedule, train.noisy_sample, train.eps_pred, x["t"])
+    np.testing.assert_allclose(back, train.x0_pred, atol=1e-4)
+    # A trained-looking (random) sample model: DDIM with 1 step returns its y0 prediction.
+    rand = randomized(cfg)
+    out1, _ = jax.jit(_sample_and_train, static_argnums=2)(rand, x, 1)
+    t_top = jnp.full((2,), 0, jnp.int32)  # 1 step: t = 0 ("leading" spacing)
+    y0 = rand.denoise(x["noisy"], t_top, x["ego_status"], rand.encode_context(x["vlm"], None),
+                      x["proposals"])  # fmt: skip
+    np.testing.assert_allclose(out1, rand.decode(y0, x["proposals"]), atol=1e-4)
+    with pytest.raises(ValueError, match="prediction"):
+        FlowConfig(prediction="v")

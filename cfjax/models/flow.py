@@ -76,6 +76,11 @@ class FlowConfig:
         a block are recomputed instead of stored, trading compute for memory.
       dtype: compute dtype of tokens and matmuls, "float32" or "bfloat16" (parameters stay
         float32; `layers.compute_dtype`).
+      prediction: what the network outputs: "epsilon" (the release) or "sample" (the clean
+        sample y0, converted to eps for DDIM by eps = (z_t - sqrt(abar) y0) / sqrt(1 - abar)).
+        Why offer "sample": the output layer is zero-initialised, so an untrained eps model
+        predicts eps = 0 and DDIM then returns z_T / sqrt(abar_T), noise amplified ~14x,
+        while an untrained sample model returns y0 = 0, i.e. the proposal unchanged.
     """
 
     d_model: int = 256
@@ -91,9 +96,12 @@ class FlowConfig:
     num_train_timesteps: int = diffusion.NUM_TRAIN_TIMESTEPS
     remat: bool = False
     dtype: str = "float32"
+    prediction: Literal["epsilon", "sample"] = "epsilon"
 
     def __post_init__(self):
         check_compute_dtype(self.dtype, "FlowConfig")
+        if self.prediction not in ("epsilon", "sample"):
+            raise ValueError(f"prediction must be 'epsilon' or 'sample', got {self.prediction!r}")
         if self.d_model % self.num_heads:
             raise ValueError(f"d_model {self.d_model} not divisible by heads {self.num_heads}")
         if self.head_dim % 2:
@@ -364,7 +372,12 @@ class FlowContext:
 
 @struct.dataclass
 class FlowTrainOutput:
-    """One training forward of the Flow (all (B, K, P, 3) but `timesteps`)."""
+    """One training forward of the Flow (all (B, K, P, 3) but `timesteps`).
+
+    eps_pred / eps_target: the predicted and the true noise; x0_pred / clean_sample: the
+    predicted and the true y0. `denoiser_pred` / `denoiser_target` is the pair the diffusion
+    loss regresses: the eps pair for prediction "epsilon", the y0 pair for "sample".
+    """
 
     eps_pred: Float[Array, "B K P 3"]
     eps_target: Float[Array, "B K P 3"]
@@ -372,9 +385,20 @@ class FlowTrainOutput:
     x0_pred: Float[Array, "B K P 3"]
     decoded: Float[Array, "B K P 3"]
     timesteps: Int[Array, " B"]
+    clean_sample: Float[Array, "B K P 3"]
+    prediction: str = struct.field(pytree_node=False, default="epsilon")
+
+    @property
+    def denoiser_pred(self) -> Float[Array, "B K P 3"]:
+        return self.x0_pred if self.prediction == "sample" else self.eps_pred
+
+    @property
+    def denoiser_target(self) -> Float[Array, "B K P 3"]:
+        return self.clean_sample if self.prediction == "sample" else self.eps_target
 
     def validate(self) -> FlowTrainOutput:
-        specs = {n: "B K P 3" for n in ("eps_pred", "eps_target", "noisy_sample", "x0_pred")}
+        names = ("eps_pred", "eps_target", "noisy_sample", "x0_pred", "clean_sample")
+        specs = {n: "B K P 3" for n in names}
         check_fields(self, {**specs, "decoded": "B K P 3", "timesteps": "B"})
         return self
 
@@ -581,15 +605,21 @@ class Flow(nnx.Module):
         `diffusion.ddim_sample`) or "flow_matching" (Euler, static N, velocity prediction).
         """
         batch = noise.shape[0]
+        if schedule is None:
+            schedule = diffusion.scaled_linear_schedule(self.config.num_train_timesteps)
 
         def eps_fn(x, t):
-            return self.denoise(x, jnp.broadcast_to(t, (batch,)), ego_status, context, proposals)
+            t_b = jnp.broadcast_to(t, (batch,))
+            out = self.denoise(x, t_b, ego_status, context, proposals)
+            if self.config.prediction == "sample":
+                return diffusion.eps_from_x0(schedule, x, out, t_b)
+            return out
 
         if method == "ddim":
-            if schedule is None:
-                schedule = diffusion.scaled_linear_schedule(self.config.num_train_timesteps)
             x0 = diffusion.ddim_sample(eps_fn, noise, schedule, num_steps, max_steps=max_steps)
         elif method == "flow_matching":
+            if self.config.prediction != "epsilon":
+                raise ValueError("flow_matching predicts a velocity: use prediction='epsilon'")
             x0 = diffusion.flow_matching_sample(
                 eps_fn, noise, num_steps, self.config.num_train_timesteps
             )
@@ -607,14 +637,17 @@ class Flow(nnx.Module):
         t: Int[Array, " B"],
         schedule: diffusion.DiffusionSchedule,
     ) -> FlowTrainOutput:
-        """Noise the target at t (one per sample), predict eps, and decode the x0 estimate.
+        """Noise the target at t (one per sample), predict eps (or y0), decode the x0 estimate.
 
         Draw `t` with `diffusion.sample_timesteps` and `noise` as independent N(0, I) per mode.
         """
         y0 = self.target(gt, proposals)
         z_t = diffusion.add_noise(schedule, y0, noise, t)
-        eps_hat = self.denoise(z_t, t, ego_status, context, proposals)
-        x0_hat = diffusion.predict_x0(schedule, z_t, eps_hat, t)
+        out = self.denoise(z_t, t, ego_status, context, proposals)
+        if self.config.prediction == "sample":
+            x0_hat, eps_hat = out, diffusion.eps_from_x0(schedule, z_t, out, t)
+        else:
+            x0_hat, eps_hat = diffusion.predict_x0(schedule, z_t, out, t), out
         return FlowTrainOutput(
             eps_pred=eps_hat,
             eps_target=noise,
@@ -622,6 +655,8 @@ class Flow(nnx.Module):
             x0_pred=x0_hat,
             decoded=self.decode(x0_hat, proposals),
             timesteps=t,
+            clean_sample=y0,
+            prediction=self.config.prediction,
         )
 
 

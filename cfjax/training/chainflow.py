@@ -96,7 +96,11 @@ def model_config(m: ModelConfig, manifest: dict) -> cf.ChainFlowConfig:
     if m.dit_blocks is not None:
         flow = dataclasses.replace(flow, num_blocks=m.dit_blocks)
     flow = dataclasses.replace(
-        flow, space=m.flow_space, use_proposal_tokens=m.use_proposal_tokens, remat=m.remat_dit
+        flow,
+        space=m.flow_space,
+        use_proposal_tokens=m.use_proposal_tokens,
+        remat=m.remat_dit,
+        prediction=m.flow_prediction,
     )
     enc = dataclasses.replace(enc, lora_rank=m.lora_rank)
     if m.d_model is not None and m.d_model != enc.d_model:

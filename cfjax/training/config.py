@@ -41,6 +41,10 @@ class ModelConfig:
     flow_context: Literal["vlm", "bev"] = "vlm"
     flow_space: Literal["residual", "trajectory"] = "residual"
     use_proposal_tokens: bool = False
+    # What the DiT predicts: the noise (the release) or the clean residual ("sample"): with a
+    # few hundred stage-II steps the eps model's shrunken predictions are amplified by DDIM
+    # (see FlowConfig.prediction), a sample model starts as "proposal unchanged".
+    flow_prediction: Literal["epsilon", "sample"] = "epsilon"
     lora_rank: int = 8
     remat_dit: bool = False
     # Activations and matmuls in bfloat16 over float32 parameters and optimiser state

@@ -62,7 +62,7 @@ def stage_one_loss(model: ChainFlow, batch: dict, key: jax.Array, online_targets
 
 
 def stage_two_loss(model: ChainFlow, batch: dict, key: jax.Array, online_targets: bool = True):
-    """Everything trains: Chain, Flow (winner-mode eps MSE, x0-hat trajectory L1), scorer."""
+    """Everything trains: Chain, Flow (winner-mode eps (or y0) MSE, x0-hat L1), scorer."""
     k_drop, k_t, k_eps = jax.random.split(key, 3)
     scene, ego = model.encode(batch)
     chain = model.propose(batch, scene, ego, dropout_key=k_drop)
@@ -81,8 +81,8 @@ def stage_two_loss(model: ChainFlow, batch: dict, key: jax.Array, online_targets
     logits = model.score(refined, scene, ego).logits
     total = L.total_loss(
         L.LossWeights.stage_two(), chain.proposal_list, batch["expert"], logits, targets,
-        target_long=batch["expert_long"], pred_eps=out.eps_pred, target_eps=out.eps_target,
-        refined_proposals=refined,
+        target_long=batch["expert_long"], pred_eps=out.denoiser_pred,
+        target_eps=out.denoiser_target, refined_proposals=refined,
     )  # fmt: skip
     return total.loss, _terms(total, {"target_pdms_mean": _pdms(targets)})
 
