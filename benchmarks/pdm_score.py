@@ -11,7 +11,8 @@ compile); throughput is the median of `repeats` runs. The oracle (tests/pdm_orac
 one candidate at a time as NAVSIM's `pdm_score()` does (reference and candidate simulated and
 scored as a pair), so its rate does not depend on B x K: it is timed on `oracle_candidates`
 candidates and the per-candidate time extrapolated. Writes benchmarks/results/pdm_score.json
-with the load average beside the numbers: the 2 cores of this machine are shared.
+with the load average beside the numbers: the 2 cores of this machine are shared, so the
+process CPU time of each run is recorded too (it is much less sensitive to other jobs).
 """
 
 from __future__ import annotations
@@ -69,11 +70,12 @@ def time_jax(n_scenes: int, k: int, args: Args) -> dict:
     compiled = jax.jit(pdm_score).lower(scene, cands).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(scene, cands))  # warm-up
-    runs = []
+    runs, cpu = [], []
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = jax.block_until_ready(compiled(scene, cands))
         runs.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     run_s = float(np.median(runs))
     return {
         "B": n_scenes,
@@ -81,6 +83,7 @@ def time_jax(n_scenes: int, k: int, args: Args) -> dict:
         "compile_s": compile_s,
         "run_s_median": run_s,
         "run_s_all": runs,
+        "cpu_s_median": float(np.median(cpu)),
         "candidates_per_s": n_scenes * k / run_s,
         "mean_pdms": float(jnp.mean(result.pdms)),
     }
@@ -127,11 +130,12 @@ def main(args: Args) -> dict:
     result["oracle"] = time_oracle(args)
     result["load_average_after"] = os.getloadavg()[0]
     oracle_rate = result["oracle"]["candidates_per_s"]
-    print(f"{'B x K':>9} {'compile s':>10} {'run s':>8} {'JAX cand/s':>11} "
+    print(f"{'B x K':>9} {'compile s':>10} {'run s':>8} {'cpu s':>7} {'JAX cand/s':>11} "
           f"{'oracle cand/s':>14} {'ratio':>7}")  # fmt: skip
     for r in result["jax_runs"]:
         r["ratio_vs_oracle"] = r["candidates_per_s"] / oracle_rate
         print(f"{r['B']:>4} x {r['K']:<3} {r['compile_s']:>10.1f} {r['run_s_median']:>8.3f} "
+              f"{r['cpu_s_median']:>7.3f} "
               f"{r['candidates_per_s']:>11.0f} {oracle_rate:>14.1f} "
               f"{r['ratio_vs_oracle']:>7.0f}")  # fmt: skip
     print(f"oracle: {result['oracle']['ms_per_candidate']:.1f} ms / candidate over "
