@@ -95,6 +95,17 @@ def test_seeded_shuffle_and_process_sharding(split_dir):
     p0, p1 = order(seed=1, shard_index=0, shard_count=2), order(seed=1, shard_index=1,
                                                                    shard_count=2)  # fmt: skip
     assert not set(p0) & set(p1) and sorted(p0 + p1) == list(range(12))
+
+    # Two processes with half the batch see the global batches of one process (repeated
+    # epochs included): the shuffle is global, the slice comes after it.
+    def batches(count, index, batch):
+        ds = make_dataset(split_dir, batch_size=batch, seed=3, shard_index=index,
+                          shard_count=count)  # fmt: skip
+        return [set(int(x) for x in ds[i]["scene_id"]) for i in range(7)]
+
+    one = batches(1, 0, 4)
+    two = [a | b for a, b in zip(batches(2, 0, 2), batches(2, 1, 2))]
+    assert one == two
     with pytest.raises(ValueError, match="shard_index"):
         make_dataset(split_dir, batch_size=1, shard_index=2, shard_count=2)
 

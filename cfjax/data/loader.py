@@ -1,4 +1,4 @@
-"""Loading scenes through grain: seeded shuffle, per-process sharding, resumable iterators,
+"""Loading scenes through grain: seeded shuffle, per-process slices, resumable iterators,
 fixed-size padding with masks at batch time (static shapes for jit).
 
     it = make_iterator("data/synth/train", batch_size=32, seed=0)
@@ -244,22 +244,27 @@ def make_dataset(
     drop_remainder: bool = True,
     on_error: str = "raise",
 ) -> grain.MapDataset:
-    """grain pipeline: source -> per-process slice -> seeded shuffle (reshuffled every epoch)
-    -> repeat -> pad -> batch.
+    """grain pipeline: source -> seeded shuffle (reshuffled every epoch) -> repeat ->
+    per-process slice -> pad -> batch.
 
-    shard_index / shard_count: this process takes scenes shard_index, shard_index + count, ...
-    (use jax.process_index() / jax.process_count() for multi-host). num_epochs None repeats
+    shard_index / shard_count: this process takes positions shard_index, shard_index + count,
+    ... of the one global shuffled stream (use jax.process_index() / jax.process_count() for
+    multi-host), with batch_size the per-process batch. Why slice after the shuffle: then
+    global batch i (the processes' batches i together) holds the same scenes as batch i of a
+    1-process run with batch_size x count, whatever the process count. num_epochs None repeats
     forever.
     """
     if not 0 <= shard_index < shard_count:
         raise ValueError(f"make_dataset: shard_index {shard_index} not in [0, {shard_count})")
     source = SceneSource(path, on_error=on_error)
     bev_size = int(source.meta.get("world", {}).get("bev", {}).get("size", 64))
-    ds = grain.MapDataset.source(source)[shard_index::shard_count]
+    ds = grain.MapDataset.source(source)
     if shuffle:
         ds = ds.shuffle(seed=seed)
     if num_epochs != 1:
         ds = ds.repeat(num_epochs)
+    if shard_count > 1:
+        ds = ds[shard_index::shard_count]
     ds = ds.map(_Pad(pad, bev_size))
     return ds.batch(batch_size, drop_remainder=drop_remainder)
 
