@@ -71,7 +71,7 @@ class PDMConfig:
     # the polygons tested after the bounding-box cull and the edges tested after the edge
     # cull (see `ego_areas_culled`); None tests every polygon / every edge of those.
     polygons_per_window: int | None = 16
-    edges_per_window: int | None = 96
+    edges_per_window: int | None = 128
     cull_windows: int = 4
 
 
