@@ -232,6 +232,11 @@ for n, (start_traj, steps, timesteps) in runs.items():
 # compound 12 imperfect predictions). A trained model (`experiments.train quickstart`,
 # then the `table5_ddim*` configs) is what shows the paper's Table 5 comparison; this
 # notebook shows the mechanics.
+#
+# This notebook keeps the release's eps prediction. `quickstart` instead predicts the clean
+# residual (`FlowConfig(prediction="sample")`): its untrained Flow returns the proposals
+# unchanged rather than amplified noise, and after 300 stage-II steps it lifts the main
+# job's PDMS from 73.8 (Chain only) to 82.8, where eps prediction gave 33.1 (BUILD_NOTES.md).
 
 # %%
 fig, axes = plt.subplots(1, 4, figsize=(14, 4.4), gridspec_kw={"width_ratios": [1, 1, 1, 1.4]})
