@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from shapely.geometry import LineString, Point, Polygon
 
 from cfjax.kinematics import box_corners
@@ -94,9 +95,10 @@ def test_projection_matches_shapely_line_locate_point():
 
 def test_points_in_polygons_by_edges_equals_the_ring_version():
     # The flat edge list (every edge, each tagged with its polygon slot, in shuffled order)
-    # gives the ring version's answer, boundary points included.
+    # gives the ring version's answer, boundary points included, for up to 32 polygons; so
+    # does the ray along -x (the side sign flipped), which `_window_areas` uses per polygon.
     rng = np.random.default_rng(1)
-    n_poly, n_vert = 16, 12
+    n_poly, n_vert = 32, 12
     verts = np.zeros((n_poly, n_vert, 2))
     mask = np.zeros((n_poly, n_vert), bool)
     for p in range(n_poly):
@@ -116,3 +118,8 @@ def test_points_in_polygons_by_edges_equals_the_ring_version():
     want = np.asarray(jax.jit(G.points_in_polygons)(pts, verts, mask))
     np.testing.assert_array_equal(got, want)
     assert want.any() and not want[np.arange(16), np.arange(16)].any()
+    leftward = {**edges, "up": -edges["up"]}
+    got = jax.jit(G.points_in_polygons_by_edges, static_argnums=3)(pts, leftward, slot, n_poly)
+    np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="at most 32"):
+        G.points_in_polygons_by_edges(pts, edges, slot, 33)

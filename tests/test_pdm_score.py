@@ -72,7 +72,7 @@ def test_ego_areas_every_step(fixture):
     for i in range(3):  # multiple_lanes, non_drivable, oncoming
         np.testing.assert_array_equal(areas[i], d["ego_areas"][..., i])
     # The polygon and edge culls are exact where they do not overflow, and flag where they do.
-    for polygons, edges in ((6, None), (16, 24)):
+    for polygons, edges in ((3, None), (4, 8), (16, 24)):
         culled, overflow = jax.jit(
             jax.vmap(
                 jax.vmap(
@@ -90,12 +90,24 @@ def test_ego_areas_every_step(fixture):
 
 
 @pytest.mark.usefixtures("x64")
-@pytest.mark.parametrize("polygons, edges", [(None, None), (6, None), (4, 8)])
-def test_cull_settings_never_change_the_scores(fixture, polygons, edges):
-    # Settings that overflow on some scenes fall back to the next exact test (lax.cond).
+@pytest.mark.parametrize(
+    "settings",
+    [
+        dict(polygons_per_window=None),  # every polygon
+        # Most windows overflow (the fixture scenes have 15 polygons): with room for all of
+        # them, they are redone with the second-chance budget (without / with an edge cull).
+        dict(polygons_per_window=4, second_chance_fraction=1.0),
+        dict(polygons_per_window=4, edges_per_window=8, second_chance_fraction=1.0),
+        dict(polygons_per_window=2, second_chance_fraction=0.0),  # no room: every window
+        dict(polygons_per_window=2, second_chance_polygons=3),  # budget too small: every polygon
+    ],
+)
+def test_cull_settings_never_change_the_scores(fixture, settings):
+    # Windows over the budget are redone with the second-chance budget, and if that does not
+    # do, the whole batch falls back to the next exact test (lax.cond).
     d, scenes = fixture
     states = jnp.asarray(d["simulated_states"])
-    config = PDMConfig(polygons_per_window=polygons, edges_per_window=edges)
+    config = PDMConfig(**settings)
     result = jax.jit(pdm_score_states, static_argnames="config")(
         scenes, states[:, 1:], states[:, 0], config=config
     )

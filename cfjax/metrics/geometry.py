@@ -15,7 +15,6 @@ from __future__ import annotations
 import functools
 
 import jax.numpy as jnp
-from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 
@@ -56,7 +55,9 @@ def polygon_edges(
 def _crossings(px, py, e) -> tuple[Bool[Array, "..."], Bool[Array, "..."]]:
     """(the +x ray from p crosses edge e, p lies on e), broadcasting p against e."""
     cross = e["dx"] * (py - e["ay"]) - e["dy"] * (px - e["ax"])
-    y_lo = jnp.where(e["valid"], e["y_lo"], jnp.inf)  # padding edges match no y
+    y_lo = e["y_lo"]
+    if "valid" in e:  # else padding edges already have y_lo = inf
+        y_lo = jnp.where(e["valid"], y_lo, jnp.inf)  # padding edges match no y
     in_y = py >= y_lo
     crossing = in_y & (py < e["y_hi"]) & (cross * e["up"] > 0)
     on_edge = (cross == 0) & in_y & (py <= e["y_hi"]) & (px >= e["x_lo"]) & (px <= e["x_hi"])
@@ -84,9 +85,38 @@ def points_in_polygons(
     return (total % 2 == 1) & (total < 65536)
 
 
-def _parity_and_boundary(a, b):
-    """XOR on bits 0..15, OR on bits 16..31 (associative and commutative, identity 0)."""
-    return (((a ^ b) << 16) >> 16) | (((a | b) >> 16) << 16)
+def points_in_polygons_bits(
+    points: Float[Array, "... N 2"],
+    edges: dict[str, Float[Array, "... E"]],
+    slot: Int[Array, "... E"],
+) -> Int[Array, "... N"]:
+    """Packed strict containment from a flat list of edges, each tagged with its polygon slot
+    (0..31): bit m of the uint32 result says the point is inside polygon m.
+
+    An edge of slot m contributes bit m: an XOR reduction over the list gives every
+    polygon's crossing parity, an OR reduction whether the point lies on one of its edges.
+    Equal to the ring version when the list holds every edge that can cross the points' rays
+    or touch them.
+    Why two plain reductions over chunks of 32 edges: XLA's CPU backend vectorises an XOR /
+    OR reduction over up to 32 elements (0.4 ns per point and edge here) but not a longer
+    one, nor one with a custom combiner (both flags in one word): those run 10-20x slower.
+    """
+    px, py = points[..., :, None, 0], points[..., :, None, 1]
+    bits = jnp.left_shift(jnp.uint32(1), slot.astype(jnp.uint32))
+    zero = jnp.uint32(0)
+    parity = boundary = None
+    for start in range(0, slot.shape[-1], _CHUNK):
+        e = {k: v[..., None, start : start + _CHUNK] for k, v in edges.items()}
+        crossing, on_edge = _crossings(px, py, e)  # (..., N, chunk)
+        bit = bits[..., None, start : start + _CHUNK]
+        p = jnp.bitwise_xor.reduce(jnp.where(crossing, bit, zero), axis=-1)
+        b = jnp.bitwise_or.reduce(jnp.where(on_edge, bit, zero), axis=-1)
+        parity = p if parity is None else parity ^ p
+        boundary = b if boundary is None else boundary | b
+    return parity & ~boundary  # odd crossings and no boundary hit
+
+
+_CHUNK = 32  # edges per reduction, see `points_in_polygons_bits`
 
 
 def points_in_polygons_by_edges(
@@ -95,24 +125,10 @@ def points_in_polygons_by_edges(
     slot: Int[Array, "... E"],
     num_polygons: int,
 ) -> Bool[Array, "... N M"]:
-    """`points_in_polygons` from a flat list of edges, each tagged with its polygon slot.
-
-    One reduction over the list computes every polygon's parity and boundary flag: an edge of
-    slot m contributes bit m when the ray crosses it and bit 16 + m when the point lies on it;
-    the reducer XORs the low 16 bits (crossing parity) and ORs the high 16 (boundary hit).
-    Equal to the ring version when the list holds every edge that can cross the points' rays
-    or touch them.
-    """
-    if num_polygons > 16:
-        raise ValueError(f"points_in_polygons_by_edges: at most 16 polygons, got {num_polygons}")
-    e = {k: v[..., None, :] for k, v in edges.items()}
-    px, py = points[..., :, None, 0], points[..., :, None, 1]
-    crossing, on_edge = _crossings(px, py, e)  # (..., N, E)
-    bit = jnp.left_shift(jnp.uint32(1), slot.astype(jnp.uint32))[..., None, :]
-    zero = jnp.uint32(0)
-    flags = jnp.where(crossing, bit, zero) | jnp.where(on_edge, bit << 16, zero)
-    flags = lax.reduce(flags, zero, _parity_and_boundary, (flags.ndim - 1,))
-    inside = flags & ~(flags >> 16)  # (..., N): odd crossings and no boundary hit
+    """`points_in_polygons_bits` unpacked to (..., N, num_polygons) booleans (at most 32)."""
+    if num_polygons > 32:
+        raise ValueError(f"points_in_polygons_by_edges: at most 32 polygons, got {num_polygons}")
+    inside = points_in_polygons_bits(points, edges, slot)
     shifts = jnp.arange(num_polygons, dtype=jnp.uint32)
     return (jnp.right_shift(inside[..., None], shifts) & 1) == 1
 

@@ -14,6 +14,8 @@ angles from the rear axle, first-appearance speeds for stopped tracks.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +34,7 @@ from cfjax.metrics.comfort import comfort_score
 from cfjax.metrics.geometry import (
     boxes_intersect,
     points_in_polygons,
-    points_in_polygons_by_edges,
+    points_in_polygons_bits,
     polygon_edges,
     project_onto_polyline,
     segment_intersects_box,
@@ -67,12 +69,17 @@ class PDMConfig:
     ahead_deg: float = 30.0
     behind_deg: float = 150.0
     static_collision_score: float = 0.5
-    # Performance only (results are exact either way): per window of 41 / cull_windows steps,
-    # the polygons tested after the bounding-box cull and the edges tested after the edge
-    # cull (see `ego_areas_culled`); None tests every polygon / every edge of those.
-    polygons_per_window: int | None = 16
-    edges_per_window: int | None = 128
+    # Performance only (results are exact either way, see `_ego_areas_batch`): per window of
+    # 41 / cull_windows steps, the polygons tested after the bounding-box cull and the edges
+    # tested after the edge cull (`_window_areas`); None tests every polygon / every edge of
+    # those. Windows over budget (at most second_chance_fraction of them) are redone with the
+    # second-chance budget.
+    polygons_per_window: int | None = 8
+    edges_per_window: int | None = None
     cull_windows: int = 4
+    second_chance_polygons: int = 16
+    second_chance_edges: int = 128
+    second_chance_fraction: float = 0.05
 
 
 @struct.dataclass
@@ -116,12 +123,12 @@ def _relative_angle_deg(
     return jnp.degrees(jnp.arccos(dot))
 
 
-def _ego_points(states: Float[Array, "T 11"]) -> Float[Array, "T 6 2"]:
+def _ego_points(states: Float[Array, "... T 11"]) -> Float[Array, "... T 6 2"]:
     """4 box corners (FL, RL, RR, FR), the box centre and the rear axle per step."""
     corners = ego_box_corners(states[..., :3])
     h = states[..., 2]
     centre = states[..., :2] + EGO_REAR_AXLE_TO_CENTER * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)
-    return jnp.concatenate([corners, centre[:, None], states[:, None, :2]], axis=-2)
+    return jnp.concatenate([corners, centre[..., None, :], states[..., None, :2]], axis=-2)
 
 
 def _areas_from_containment(
@@ -157,80 +164,144 @@ def ego_areas(
     return _areas_from_containment(inside, layer, on_route)
 
 
-def ego_areas_culled(
-    scene: PDMScene,
-    states: Float[Array, "T 11"],
-    max_polygons: int,
-    windows: int = 4,
-    max_edges: int | None = None,
-):
-    """`ego_areas` testing only the polygons (and edges) that can matter for the proposal.
+@dataclasses.dataclass(frozen=True)
+class _Budget:
+    """Per-window budgets of one exact tier: polygons tested (at most 32, one bit each), and
+    edges after the edge cull (None: every edge of those polygons, no cull)."""
 
-    The steps are split into `windows` consecutive windows; a window's box is the bounding
-    box of its points. A point outside a polygon's bounding box is not strictly inside it, so
-    only polygons whose box meets the window's are tested (at most `max_polygons`). With
-    `max_edges`, only their edges that can meet the +x crossing ray of some point of the
-    window are tested (at most `max_edges`): the edge's y range meets the window's, and its
-    x_max >= the window's x_min - `_EDGE_MARGIN` (why the margin: with float rounding a point
-    a few ulps right of an edge's line could still count a crossing; the error is below
-    1e-4 m for float32 coordinates under 200 m). Every other edge contributes no crossing and
-    no boundary hit, so the result is `ego_areas`' whenever nothing overflows.
-    Returns (areas, overflow): overflow = some window met more polygons or edges than allowed.
-    """
-    n = states.shape[0]
-    max_polygons = min(max_polygons, scene.polygon_layer.shape[-1])
+    polygons: int
+    edges: int | None
+
+
+def _window_boxes(
+    states: Float[Array, "... T 11"], windows: int
+) -> tuple[Float[Array, "... W S 6 2"], Float[Array, "... W 2"], Float[Array, "... W 2"]]:
+    """The 6 test points per step, split into `windows` windows of S steps, and each window's
+    bounding box (lo, hi). The last step is repeated to fill the last window."""
+    n = states.shape[-2]
     per_window = -(-n // windows)
-    points = _ego_points(states)  # (T, 6, 2)
-    # Pad by repeating the last step so every window has the same length.
-    pad = per_window * windows - n
-    points = jnp.concatenate([points, jnp.repeat(points[-1:], pad, axis=0)], axis=0)
-    points = points.reshape(windows, per_window * 6, 2)
-    lo, hi = points.min(axis=1), points.max(axis=1)  # (W, 2)
+    points = _ego_points(states)  # (..., T, 6, 2)
+    pad = jnp.repeat(points[..., -1:, :, :], per_window * windows - n, axis=-3)
+    points = jnp.concatenate([points, pad], axis=-3)
+    points = points.reshape(points.shape[:-3] + (windows, per_window, 6, 2))
+    return points, points.min(axis=(-3, -2)), points.max(axis=(-3, -2))
+
+
+def _near_polygons(
+    scene: PDMScene, lo: Float[Array, "... W 2"], hi: Float[Array, "... W 2"]
+) -> Bool[Array, "... W P"]:
+    """Polygons whose bounding box meets the window's box (only those can hold a point)."""
     mask = scene.polygon_vertex_mask[..., None]
-    p_lo = jnp.min(jnp.where(mask, scene.polygon_vertices, jnp.inf), axis=-2)  # (P, 2)
-    p_hi = jnp.max(jnp.where(mask, scene.polygon_vertices, -jnp.inf), axis=-2)
-    near = jnp.all(hi[:, None] >= p_lo, axis=-1) & jnp.all(lo[:, None] <= p_hi, axis=-1)
-    near = near & (scene.polygon_layer >= 0)  # (W, P)
-    pick, n_near = _first_true(near, max_polygons)  # (W, M), unused slots -> index P
-    overflow = jnp.any(n_near > max_polygons)
-    # The empty polygon appended at index P (no vertices, layer -1) fills unused slots.
-    vertices = jnp.concatenate([scene.polygon_vertices, scene.polygon_vertices[:1]], axis=0)
-    vmask = jnp.concatenate([scene.polygon_vertex_mask, jnp.zeros_like(mask[:1, :, 0])], axis=0)
-    layer = jnp.concatenate([scene.polygon_layer, -jnp.ones_like(scene.polygon_layer[:1])])
-    on_route = jnp.concatenate([scene.polygon_on_route, jnp.zeros_like(scene.polygon_on_route[:1])])
-    if max_edges is None:
-        inside = points_in_polygons(points, vertices[pick], vmask[pick])  # (W, 6 S, M)
-    else:
-        edges = polygon_edges(vertices[pick], vmask[pick])  # (W, M, V) each
-        n_vert = vertices.shape[1]
-        max_edges = min(max_edges, max_polygons * n_vert)
-        flat = {k: v.reshape(windows, max_polygons * n_vert) for k, v in edges.items()}
-        relevant = (
-            flat["valid"]
-            & (flat["y_lo"] <= hi[:, 1:])
-            & (flat["y_hi"] >= lo[:, 1:])
-            & (flat["x_hi"] >= lo[:, :1] - _EDGE_MARGIN)
-        )
+    p_lo = jnp.min(jnp.where(mask, scene.polygon_vertices, jnp.inf), axis=-2)[..., None, :, :]
+    p_hi = jnp.max(jnp.where(mask, scene.polygon_vertices, -jnp.inf), axis=-2)[..., None, :, :]
+    near = jnp.all(hi[..., None, :] >= p_lo, -1) & jnp.all(lo[..., None, :] <= p_hi, -1)
+    return near & (scene.polygon_layer[..., None, :] >= 0)
+
+
+def _window_areas(
+    tables: dict[str, Array],
+    b: Int[Array, ""],
+    near: Bool[Array, " P"],
+    points: Float[Array, "S 6 2"],
+    lo: Float[Array, "2"],
+    hi: Float[Array, "2"],
+    budget: _Budget,
+):
+    """`ego_areas` flags of one window of S steps of scene b, testing only what can matter.
+
+    A point outside a polygon's bounding box is not strictly inside it, so only the `near`
+    polygons are tested (at most `budget.polygons`, first in index order). With
+    `budget.edges`, only the edges that can meet a point's crossing ray are tested: the ray
+    runs along +x or -x, chosen per polygon as the side with fewer edges (both give the same
+    parity off the boundary: the whole line crosses a ring an even number of times), and an
+    edge counts if its y range meets the window's and it reaches the window on the ray's side
+    (within `_EDGE_MARGIN`: with float rounding a point a few ulps past an edge's line could
+    still count a crossing; the error is below 1e-4 m for float32 coordinates under 200 m).
+    An edge a point lies on meets the window's box, so it is kept either way. Every other
+    edge contributes no crossing and no boundary hit, so the flags are `ego_areas`' whenever
+    nothing overflows.
+    Returns ((multiple_lanes, non_drivable, oncoming, in_intersection) each (S,), overflow):
+    overflow = the window met more polygons or edges than the budget.
+    """
+    pick, n_near = _first_true(near, budget.polygons)  # (M,), unused slots -> P (empty)
+    # Why no masking of unused slots here: a `where` on the edge terms makes XLA fuse it into
+    # the (point, edge) loop, which then runs 10x slower; the tables end in an empty polygon.
+    rows = jnp.moveaxis(tables["edges"][b, pick], -2, 0)  # (keys, M, V)
+    e = {key: rows[i] for i, key in enumerate(_EDGE_KEYS)}
+    layer = tables["layer"][b, pick]
+    on_route = tables["on_route"][b, pick]
+    overflow = n_near > budget.polygons
+    n_vert = rows.shape[-1]
+    slot = jnp.broadcast_to(jnp.arange(budget.polygons)[:, None], rows[0].shape).reshape(-1)
+    edges = {k: v.reshape(-1) for k, v in e.items()}
+    if budget.edges is not None:
+        in_band = (e["y_lo"] <= hi[1]) & (e["y_hi"] >= lo[1])
+        plus = in_band & (e["x_hi"] >= lo[0] - _EDGE_MARGIN)
+        minus = in_band & (e["x_lo"] <= hi[0] + _EDGE_MARGIN)
+        use_minus = jnp.sum(minus, -1) < jnp.sum(plus, -1)  # (M,)
+        relevant = jnp.where(use_minus[:, None], minus, plus).reshape(-1)
+        # A -x ray crosses an upward edge when the point is right of it: flip the side sign.
+        edges["up"] = jnp.where(use_minus[:, None], -e["up"], e["up"]).reshape(-1)
+        max_edges = min(budget.edges, relevant.shape[0])
         edge_pick, n_edges = _first_true(relevant, max_edges)
-        overflow = overflow | jnp.any(n_edges > max_edges)
-        safe_pick = jnp.minimum(edge_pick, flat["valid"].shape[1] - 1)
-        chosen = {k: jnp.take_along_axis(v, safe_pick, axis=1) for k, v in flat.items()}
-        chosen["valid"] = chosen["valid"] & (edge_pick < flat["valid"].shape[1])
-        slot = safe_pick // n_vert  # (W, E)
-        inside = points_in_polygons_by_edges(points, chosen, slot, max_polygons)
-    shape = (windows, per_window, max_polygons)
-    layer = jnp.broadcast_to(layer[pick][:, None], shape).reshape(-1, max_polygons)
-    on_route = jnp.broadcast_to(on_route[pick][:, None], shape).reshape(-1, max_polygons)
-    inside = inside.reshape(windows * per_window, 6, max_polygons)
-    areas = _areas_from_containment(inside, layer, on_route)
-    areas = tuple(area[:n] for area in areas)
-    return areas, overflow
+        overflow = overflow | (n_edges > max_edges)
+        # Unused edge slots point past the end: append one empty edge (y_lo = inf).
+        empty = {
+            k: jnp.full((1,), jnp.inf if k == "y_lo" else 0.0, v.dtype) for k, v in edges.items()
+        }
+        edges = {k: jnp.concatenate([v, empty[k]])[edge_pick] for k, v in edges.items()}
+        slot = jnp.minimum(edge_pick // n_vert, budget.polygons - 1)
+    inside = points_in_polygons_bits(points.reshape(-1, 2), edges, slot)
+    return _areas_from_bits(inside.reshape(-1, 6), layer, on_route), overflow
 
 
-_EDGE_MARGIN = 1e-2  # m, see `ego_areas_culled`
+_EDGE_KEYS = ("ax", "ay", "dx", "dy", "x_lo", "x_hi", "y_lo", "y_hi", "up")
 
 
-def _first_true(flags: Bool[Array, "W N"], k: int) -> tuple[Int[Array, "W k"], Int[Array, "... W"]]:
+def _polygon_tables(scene: PDMScene) -> dict[str, Array]:
+    """Per scene, computed once and gathered per window: "edges" (B, P + 1, 9, V), the
+    `polygon_edges` terms stacked per polygon (`_EDGE_KEYS`, one contiguous row each), and
+    "layer", "on_route" (B, P + 1). Padding edges have y_lo = inf (they match no y); row P is
+    an empty polygon (layer -1) that fills unused slots."""
+    e = polygon_edges(scene.polygon_vertices, scene.polygon_vertex_mask)
+    e["y_lo"] = jnp.where(e["valid"], e["y_lo"], jnp.inf)
+    edges = jnp.stack([e[k] for k in _EDGE_KEYS], axis=-2)  # (B, P, 9, V)
+    empty = jnp.zeros_like(edges[..., :1, :, :]).at[..., _EDGE_KEYS.index("y_lo"), :].set(jnp.inf)
+    layer, on_route = scene.polygon_layer, scene.polygon_on_route
+    return {
+        "edges": jnp.concatenate([edges, empty], axis=-3),
+        "layer": jnp.concatenate([layer, -jnp.ones_like(layer[..., :1])], axis=-1),
+        "on_route": jnp.concatenate([on_route, jnp.zeros_like(on_route[..., :1])], axis=-1),
+    }
+
+
+def _areas_from_bits(
+    inside: Int[Array, "S 6"], layer: Int[Array, " M"], on_route: Bool[Array, " M"]
+) -> tuple[Bool[Array, " S"], Bool[Array, " S"], Bool[Array, " S"], Bool[Array, " S"]]:
+    """`_areas_from_containment` on packed containment words (bit m: inside polygon m)."""
+
+    def bits(flags):  # (M,) bool -> the word with bit m set where flags[m]
+        return jnp.sum(flags.astype(jnp.uint32) << jnp.arange(flags.shape[0], dtype=jnp.uint32))
+
+    drivable, lane = bits(_isin(layer, DRIVABLE_LAYERS)), bits(_isin(layer, LANE_LAYERS))
+    route = bits(_isin(layer, LANE_LAYERS) & on_route)
+    intersection = bits(layer == MapLayer.INTERSECTION)
+    corners = inside[:, :4]
+    non_drivable = jnp.any((corners & drivable) == 0, axis=-1)
+    touched = lax.population_count(jnp.bitwise_or.reduce(corners, axis=-1) & lane)
+    holds_all = (jnp.bitwise_and.reduce(corners, axis=-1) & lane) != 0
+    multiple_lanes = (touched > 1) & ~holds_all
+    oncoming = (inside[:, 4] & route) == 0
+    in_intersection = (inside[:, 5] & intersection) != 0
+    return multiple_lanes, non_drivable, oncoming, in_intersection
+
+
+_EDGE_MARGIN = 1e-2  # m, see `_window_areas`
+
+
+def _first_true(
+    flags: Bool[Array, "... N"], k: int
+) -> tuple[Int[Array, "... k"], Int[Array, "..."]]:
     """Indices of the first k True entries per row (N where fewer), and the True count.
 
     top_k of (flag, then lowest index): keeps the original order, which keeps a polygon's
@@ -240,6 +311,26 @@ def _first_true(flags: Bool[Array, "W N"], k: int) -> tuple[Int[Array, "W k"], I
     rank = flags.astype(jnp.float32) * 2.0 - jnp.arange(n, dtype=jnp.float32) / n
     value, pick = lax.top_k(rank, k)
     return jnp.where(value > 0, pick, n), jnp.sum(flags, axis=-1)
+
+
+def ego_areas_culled(
+    scene: PDMScene,
+    states: Float[Array, "T 11"],
+    max_polygons: int,
+    windows: int = 4,
+    max_edges: int | None = None,
+):
+    """`ego_areas` of one proposal, testing per window only the polygons (and edges) that can
+    matter (`_window_areas`). Returns (areas, overflow): overflow = some window met more
+    polygons or edges than allowed; where it is False the areas equal `ego_areas`'."""
+    n = states.shape[0]
+    budget = _Budget(min(max_polygons, scene.polygon_layer.shape[-1], 32), max_edges)
+    batched = jax.tree.map(lambda x: x[None], scene)
+    points, lo, hi = _window_boxes(states, windows)
+    near = _near_polygons(scene, lo, hi)  # (W, P)
+    fn = functools.partial(_window_areas, _polygon_tables(batched), 0, budget=budget)
+    areas, overflow = jax.vmap(fn)(near, points, lo, hi)  # (W, S) each, (W,)
+    return tuple(a.reshape(-1)[:n] for a in areas), jnp.any(overflow)
 
 
 def _agent_corners(scene: PDMScene) -> Float[Array, "A 51 4 2"]:
@@ -422,27 +513,60 @@ def proposal_metrics(
 
 
 def _ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config: PDMConfig):
+    """`ego_areas` for every proposal of every scene through exact tiers.
+
+    Tier 1 tests every window with the small budget; the windows that overflow it (at most
+    `second_chance_fraction` of them, compacted) are redone with the second-chance budget.
+    Only if that does not suffice does a lax.cond redo every window with the second-chance
+    budget and, if that overflows too, test every polygon: the result never depends on the
+    settings, only the time does.
+    """
+    bsz, n, t = states.shape[:3]
     n_poly = scenes.polygon_layer.shape[-1]
-    m, e, w = config.polygons_per_window, config.edges_per_window, config.cull_windows
+    w = config.cull_windows
 
     def full():
         return _per_proposal(ego_areas)(scenes, states)
 
-    def culled(edges):
-        return _per_proposal(lambda sc, st: ego_areas_culled(sc, st, m, w, edges))(scenes, states)
-
-    def polygon_culled():
-        areas, overflow = culled(None)
-        return lax.cond(jnp.any(overflow), full, lambda: areas)
-
-    if m is None:
+    if config.polygons_per_window is None or min(config.polygons_per_window, n_poly) == n_poly:
         return full()
-    m = min(m, n_poly)
-    if e is None:
-        return polygon_culled() if m < n_poly else full()
-    # The fallbacks are computed inside lax.cond branches: only when needed.
-    areas, overflow = culled(e)
-    return lax.cond(jnp.any(overflow), polygon_culled, lambda: areas)
+    points, lo, hi = _window_boxes(states, w)  # (B, N, W, S, 6, 2), (B, N, W, 2)
+    near = _near_polygons(scenes, lo.reshape(bsz, n * w, 2), hi.reshape(bsz, n * w, 2))
+    s = points.shape[-3]
+    n_windows = bsz * n * w
+    flat = (
+        jnp.arange(n_windows) // (n * w),  # the scene of each window
+        near.reshape(n_windows, n_poly),
+        points.reshape(n_windows, s, 6, 2),
+        lo.reshape(n_windows, 2),
+        hi.reshape(n_windows, 2),
+    )
+
+    tables = _polygon_tables(scenes)
+
+    def run(budget, index=None):
+        fn = jax.vmap(functools.partial(_window_areas, tables, budget=budget))
+        return fn(*flat) if index is None else fn(*(x[index] for x in flat))
+
+    def finish(areas):  # (n_windows, S) each -> (B, N, T) each
+        return tuple(a.reshape(bsz, n, w * s)[..., :t] for a in areas)
+
+    def clamp(polygons, edges):
+        return _Budget(min(polygons, n_poly, 32), edges)
+
+    second = clamp(config.second_chance_polygons, config.second_chance_edges)
+
+    def every_window_second():
+        areas, overflow = run(second)
+        return lax.cond(jnp.any(overflow), full, lambda: finish(areas))
+
+    areas, overflow = run(clamp(config.polygons_per_window, config.edges_per_window))
+    capacity = min(n_windows, max(1, math.ceil(config.second_chance_fraction * n_windows)))
+    redo = jnp.nonzero(overflow, size=capacity, fill_value=n_windows)[0]
+    redo_areas, redo_overflow = run(second, jnp.minimum(redo, n_windows - 1))
+    areas = tuple(a.at[redo].set(r, mode="drop") for a, r in zip(areas, redo_areas))
+    failed = (jnp.sum(overflow) > capacity) | jnp.any(redo_overflow & (redo < n_windows))
+    return lax.cond(failed, every_window_second, lambda: finish(areas))
 
 
 def combine_scores(
