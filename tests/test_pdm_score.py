@@ -93,7 +93,8 @@ def test_ego_areas_every_step(fixture):
 @pytest.mark.parametrize(
     "settings",
     [
-        dict(polygons_per_window=None),  # every polygon
+        dict(polygons_per_window=None, agents_per_scene=None),  # everything
+        dict(agents_per_scene=2),  # more near agents than that in some scene: every agent
         # Most windows overflow (the fixture scenes have 15 polygons): with room for all of
         # them, they are redone with the second-chance budget (without / with an edge cull).
         dict(polygons_per_window=4, second_chance_fraction=1.0),
@@ -304,3 +305,44 @@ def test_pdm_score_rejects_bad_candidate_shapes():
     scene = _road_scene()
     with pytest.raises(ValueError, match="candidates must be"):
         pdm_score(scene, jnp.zeros((1, 8, 3)))
+
+
+def test_culls_on_world_scenes_equal_testing_everything():
+    # The in-training path (world scenes, loader padding: 96 polygons, 16 agents, float32):
+    # the default culls give the scores of testing every polygon and every agent, and they
+    # are really taken (agent cull without fallback, some windows redone).
+    from cfjax.data import PadConfig, pad_scene, to_pdm_scene
+    from cfjax.metrics import pdm as P
+    from cfjax.world import WorldConfig, generate_scenes
+
+    cfg = WorldConfig()
+    padded = [
+        pad_scene(r, PadConfig(), cfg.bev.size) for r in generate_scenes(5, "test", range(8), cfg)
+    ]
+    batch = {k: np.stack([p[k] for p in padded]) for k in padded[0]}
+    scene = to_pdm_scene({k: jnp.asarray(v) for k, v in batch.items()})
+    rng = np.random.default_rng(0)
+    cands = np.repeat(batch["expert"][:, None].astype(np.float32), 24, axis=1)
+    cands[..., 0] *= rng.uniform(0.5, 1.3, cands.shape[:2] + (1,))
+    cands[..., 1] += rng.normal(0.0, 1.5, cands.shape[:2] + (1,)) * np.linspace(0, 1, 8)
+    everything = PDMConfig(polygons_per_window=None, agents_per_scene=None)
+    score = jax.jit(pdm_score, static_argnames="config")
+    want = score(scene, jnp.asarray(cands), config=everything)
+    got = score(scene, jnp.asarray(cands))
+    for key in SUB_SCORES + ("collision_time", "ttc_time"):
+        np.testing.assert_array_equal(getattr(got, key), getattr(want, key), err_msg=key)
+    assert np.asarray(want.nc).min() < 1 and np.asarray(want.dac).min() < 1
+
+    default = PDMConfig()
+    states = jax.jit(P.simulate_trajectory)(scene.initial_state[:, None], jnp.asarray(cands))
+    extent = P._agent_extent(scene, P._agent_corners(scene))
+    near = jax.vmap(jax.vmap(P._near_agents, in_axes=(None, None, 0, None)), (0, 0, 0, None))(
+        extent, scene.agent_valid, states, default
+    )
+    per_scene = np.asarray(near.any(axis=1).sum(-1))
+    assert per_scene.max() <= default.agents_per_scene < scene.agent_type.shape[-1]
+    assert np.asarray(scene.agent_valid).sum(-1).max() > per_scene.min()  # some agents culled
+    _, lo, hi = P._window_boxes(states, default.cull_windows)
+    n_near = np.asarray(P._near_polygons(scene, lo.reshape(8, -1, 2), hi.reshape(8, -1, 2)).sum(-1))
+    over = np.mean(n_near > default.polygons_per_window)
+    assert 0 < over <= default.second_chance_fraction, over

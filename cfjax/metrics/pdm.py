@@ -78,8 +78,11 @@ class PDMConfig:
     edges_per_window: int | None = None
     cull_windows: int = 4
     second_chance_polygons: int = 16
-    second_chance_edges: int = 128
+    second_chance_edges: int | None = None
     second_chance_fraction: float = 0.05
+    # NC / TTC test only the agents that can meet a proposal of the scene, at most this many
+    # per scene (None: every agent); see `_collisions_batch`.
+    agents_per_scene: int | None = 8
 
 
 @struct.dataclass
@@ -363,6 +366,7 @@ def no_at_fault_collision(
     states: Float[Array, "41 11"],
     at_fault_lateral: Bool[Array, "41"],
     config: PDMConfig = PDMConfig(),
+    agent_corners: Float[Array, "A 51 4 2"] | None = None,
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """NC and the first at-fault step for one proposal.
 
@@ -375,7 +379,9 @@ def no_at_fault_collision(
     n = states.shape[0]
     dtype = states.dtype
     corners = ego_box_corners(states[:, :3])  # (T, 4, 2)
-    agents = jnp.swapaxes(_agent_corners(scene)[:, :n], 0, 1)  # (T, A, 4, 2)
+    if agent_corners is None:
+        agent_corners = _agent_corners(scene)
+    agents = jnp.swapaxes(agent_corners[:, :n], 0, 1)  # (T, A, 4, 2)
     present = jnp.swapaxes(scene.agent_present[:, :n], 0, 1) & scene.agent_valid  # (T, A)
     overlap = boxes_intersect(corners[:, None], agents) & present
 
@@ -407,6 +413,7 @@ def time_to_collision(
     states: Float[Array, "41 11"],
     risky_area: Bool[Array, "41"],
     config: PDMConfig = PDMConfig(),
+    agent_corners: Float[Array, "A 51 4 2"] | None = None,
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """TTC in {0, 1} and the first violating step for one proposal.
 
@@ -428,7 +435,9 @@ def time_to_collision(
     shift = velocity[:, None, :] * (future.astype(dtype) * 0.1)[None, :, None]  # (T, F, 2)
     ego = corners[:, None] + shift[:, :, None, :]  # (T, F, 4, 2)
     obs_idx = jnp.minimum(jnp.arange(n)[:, None] + future[None, :], NUM_OBSERVATION_STEPS - 1)
-    agents = jnp.moveaxis(_agent_corners(scene)[:, obs_idx], 0, 2)  # (T, F, A, 4, 2)
+    if agent_corners is None:
+        agent_corners = _agent_corners(scene)
+    agents = jnp.moveaxis(agent_corners[:, obs_idx], 0, 2)  # (T, F, A, 4, 2)
     present = jnp.moveaxis(scene.agent_present[:, obs_idx], 0, 2) & scene.agent_valid
     overlap = boxes_intersect(ego[:, :, None], agents) & present  # (T, F, A)
     overlap = overlap & (speed >= config.ttc_stopped_speed)[:, None, None]
@@ -467,13 +476,84 @@ def driving_direction_compliance(
     return jnp.where(m < config.ddc_compliance, 1.0, jnp.where(m < config.ddc_violation, 0.5, 0.0))
 
 
+def _collisions(
+    scene: PDMScene, states: Float[Array, "41 11"], areas, config: PDMConfig, agent_corners=None
+) -> dict[str, Float[Array, ""]]:
+    """NC and TTC (with their first steps) of one proposal."""
+    multiple_lanes, non_drivable, _, in_intersection = areas
+    lateral = multiple_lanes | non_drivable
+    nc, collision_time = no_at_fault_collision(scene, states, lateral, config, agent_corners)
+    risky = multiple_lanes | non_drivable | in_intersection
+    ttc, ttc_time = time_to_collision(scene, states, risky, config, agent_corners)
+    return {"nc": nc, "collision_time": collision_time, "ttc": ttc, "ttc_time": ttc_time}
+
+
+_AGENT_FIELDS = ("agent_box", "agent_velocity", "agent_present", "agent_type", "agent_is_dynamic")
+_AGENT_MARGIN = 1e-2  # m, see `_near_agents`
+
+
+def _agent_extent(
+    scene: PDMScene, corners: Float[Array, "... A 51 4 2"]
+) -> tuple[Float[Array, "... A 2"], Float[Array, "... A 2"]]:
+    """Bounding box of each agent's box over every step it is present (inf if never)."""
+    present = scene.agent_present[..., None, None]
+    lo = jnp.min(jnp.where(present, corners, jnp.inf), axis=(-3, -2))
+    hi = jnp.max(jnp.where(present, corners, -jnp.inf), axis=(-3, -2))
+    return lo, hi
+
+
+def _near_agents(
+    extent, valid: Bool[Array, " A"], states: Float[Array, "41 11"], config: PDMConfig
+) -> Bool[Array, " A"]:
+    """Agents that can meet the proposal: their extent meets the ego's swept box, grown by
+    the farthest TTC look-ahead shift (speed x 0.1 s x max f) and `_AGENT_MARGIN` (so that a
+    box left out is apart by more than the rounding of the separating-axis test)."""
+    corners = ego_box_corners(states[:, :3])  # (T, 4, 2)
+    speed = jnp.hypot(states[:, 3], states[:, 4])
+    reach = jnp.max(speed) * 0.1 * max(config.ttc_future_steps) + _AGENT_MARGIN
+    lo = corners.min(axis=(0, 1)) - reach
+    hi = corners.max(axis=(0, 1)) + reach
+    near = jnp.all(hi >= extent[0], axis=-1) & jnp.all(lo <= extent[1], axis=-1)
+    return near & valid
+
+
+def _collisions_batch(scenes: PDMScene, states, areas, config: PDMConfig):
+    """`_collisions` for every proposal, over only the agents of each scene that can meet
+    one of its proposals (`_near_agents`; at most `config.agents_per_scene`); an agent left
+    out meets no ego box, so it changes neither score. If some scene has more, every agent
+    is tested (lax.cond). Why per scene and not per proposal: the agent-only terms (corners,
+    normals, projections) are then computed once per scene, not once per proposal."""
+    n_agents = scenes.agent_type.shape[-1]
+    corners = _agent_corners(scenes)  # (B, A, 51, 4, 2)
+
+    def over(scene, agent_corners):
+        fn = jax.vmap(_collisions, in_axes=(None, 0, 0, None, None))
+        fn = jax.vmap(fn, in_axes=(0, 0, 0, None, 0))
+        return fn(scene, states, areas, config, agent_corners)
+
+    k = config.agents_per_scene
+    if k is None or k >= n_agents:
+        return over(scenes, corners)
+    extent = _agent_extent(scenes, corners)
+    per_scene = jax.vmap(_near_agents, in_axes=(None, None, 0, None))
+    near = jax.vmap(per_scene, in_axes=(0, 0, 0, None))(extent, scenes.agent_valid, states, config)
+    pick, n_near = _first_true(jnp.any(near, axis=1), k)  # (B, k), unused slots -> A
+    safe = jnp.minimum(pick, n_agents - 1)
+
+    def take(x):  # (B, A, ...) -> (B, k, ...)
+        return jnp.take_along_axis(x, safe.reshape(safe.shape + (1,) * (x.ndim - 2)), axis=1)
+
+    def culled():
+        subset = {name: take(getattr(scenes, name)) for name in _AGENT_FIELDS}
+        subset["agent_type"] = jnp.where(pick < n_agents, subset["agent_type"], -1)  # unused
+        return over(scenes.replace(**subset), take(corners))
+
+    return lax.cond(jnp.any(n_near > k), lambda: over(scenes, corners), culled)
+
+
 def _proposal_metrics(scene: PDMScene, states: Float[Array, "41 11"], areas, config: PDMConfig):
-    """Every per-proposal quantity of one scene (EP normalisation happens outside)."""
-    multiple_lanes, non_drivable, oncoming, in_intersection = areas
-    nc, collision_time = no_at_fault_collision(scene, states, multiple_lanes | non_drivable, config)
-    ttc, ttc_time = time_to_collision(
-        scene, states, multiple_lanes | non_drivable | in_intersection, config
-    )
+    """The per-proposal quantities of one scene other than NC / TTC (`_collisions`)."""
+    _, non_drivable, oncoming, _ = areas
     dac = 1.0 - jnp.any(non_drivable).astype(states.dtype)
     h = states[:, 2]
     centre = states[:, :2] + EGO_REAR_AXLE_TO_CENTER * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)
@@ -481,14 +561,10 @@ def _proposal_metrics(scene: PDMScene, states: Float[Array, "41 11"], areas, con
         centre[jnp.asarray([0, -1])], scene.centerline[:, :2], scene.centerline_mask
     )
     return {
-        "nc": nc,
         "dac": dac,
         "ddc": driving_direction_compliance(states, oncoming, config).astype(states.dtype),
-        "ttc": ttc,
         "comfort": comfort_score(states),
         "progress_raw": jnp.maximum(proj[1] - proj[0], 0.0),
-        "collision_time": collision_time,
-        "ttc_time": ttc_time,
     }
 
 
@@ -502,14 +578,14 @@ def proposal_metrics(
 ) -> dict[str, Float[Array, "B N"]]:
     """Per-proposal nc, dac, ddc, ttc, comfort, progress_raw, collision_time, ttc_time.
 
-    The ego areas come from the cheapest exact test that does not overflow anywhere in the
-    batch (one lax.cond each, so the result never depends on the settings): the edge-culled
-    test (`config.edges_per_window`), else the polygon-culled one
-    (`config.polygons_per_window`), else every polygon.
+    The ego areas (`_ego_areas_batch`) and NC / TTC (`_collisions_batch`) test only the map
+    polygons and agents that can matter, with exact fallbacks behind lax.cond: the result
+    never depends on the performance settings of `PDMConfig`, only the time does.
     """
     areas = _ego_areas_batch(scenes, states, config)
     per_scene = jax.vmap(_proposal_metrics, in_axes=(None, 0, 0, None))
-    return jax.vmap(per_scene, in_axes=(0, 0, 0, None))(scenes, states, areas, config)
+    metrics = jax.vmap(per_scene, in_axes=(0, 0, 0, None))(scenes, states, areas, config)
+    return {**metrics, **_collisions_batch(scenes, states, areas, config)}
 
 
 def _ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config: PDMConfig):
