@@ -121,5 +121,18 @@ def test_points_in_polygons_by_edges_equals_the_ring_version():
     leftward = {**edges, "up": -edges["up"]}
     got = jax.jit(G.points_in_polygons_by_edges, static_argnums=3)(pts, leftward, slot, n_poly)
     np.testing.assert_array_equal(got, want)
+    # float64 takes the scanned variant (`_bits_scanned`); an edge count that is not a
+    # multiple of the chunk exercises its padding.
+    with jax.enable_x64(True):
+        pts64, verts64 = jnp.asarray(pts, jnp.float64), jnp.asarray(verts, jnp.float64)
+        as64 = {k: v.reshape(-1)[order] for k, v in G.polygon_edges(verts64, mask).items()}
+        real = np.asarray(as64["valid"])  # only the real edges: a count that is not a
+        assert real.sum() % G._CHUNK != 0  # multiple of the chunk exercises the padding
+        as64 = {k: v[real] for k, v in as64.items()}
+        got = jax.jit(G.points_in_polygons_by_edges, static_argnums=3)(
+            pts64, as64, slot[real], n_poly
+        )
+        want = jax.jit(G.points_in_polygons)(pts64, verts64, mask)
+    np.testing.assert_array_equal(got, want)
     with pytest.raises(ValueError, match="at most 32"):
         G.points_in_polygons_by_edges(pts, edges, slot, 33)

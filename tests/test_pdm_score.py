@@ -90,29 +90,33 @@ def test_ego_areas_every_step(fixture):
 
 
 @pytest.mark.usefixtures("x64")
-@pytest.mark.parametrize(
-    "settings",
-    [
-        dict(polygons_per_window=None, agents_per_scene=None),  # everything
-        dict(agents_per_scene=2),  # more near agents than that in some scene: every agent
+def test_cull_settings_never_change_the_scores(fixture):
+    # Windows over the budget are redone with the second-chance budget, and if that does not
+    # do, the whole batch falls back to the next exact test (lax.cond); likewise for agents.
+    # The pieces are compared directly (one pdm_score compile per setting would cost ~1 min).
+    from cfjax.metrics import pdm as P
+
+    d, scenes = fixture
+    states = jnp.asarray(d["simulated_states"])
+    everything = PDMConfig(polygons_per_window=None, agents_per_scene=None)
+    want_areas = jax.jit(P._ego_areas_batch, static_argnums=2)(scenes, states, everything)
+    for settings in (
         # Most windows overflow (the fixture scenes have 15 polygons): with room for all of
         # them, they are redone with the second-chance budget (without / with an edge cull).
         dict(polygons_per_window=4, second_chance_fraction=1.0),
         dict(polygons_per_window=4, edges_per_window=8, second_chance_fraction=1.0),
         dict(polygons_per_window=2, second_chance_fraction=0.0),  # no room: every window
         dict(polygons_per_window=2, second_chance_polygons=3),  # budget too small: every polygon
-    ],
-)
-def test_cull_settings_never_change_the_scores(fixture, settings):
-    # Windows over the budget are redone with the second-chance budget, and if that does not
-    # do, the whole batch falls back to the next exact test (lax.cond).
-    d, scenes = fixture
-    states = jnp.asarray(d["simulated_states"])
-    config = PDMConfig(**settings)
-    result = jax.jit(pdm_score_states, static_argnames="config")(
-        scenes, states[:, 1:], states[:, 0], config=config
-    )
-    _assert_matches(result, d, float_atol=1e-9)
+    ):
+        got = jax.jit(P._ego_areas_batch, static_argnums=2)(scenes, states, PDMConfig(**settings))
+        for g, w in zip(got, want_areas):
+            np.testing.assert_array_equal(g, w, err_msg=str(settings))
+    want = jax.jit(P._collisions_batch, static_argnums=3)(scenes, states, want_areas, everything)
+    for k in (2, 4):  # 2: more near agents than that in some scene, so every agent is tested
+        config = PDMConfig(agents_per_scene=k)
+        got = jax.jit(P._collisions_batch, static_argnums=3)(scenes, states, want_areas, config)
+        for key in want:
+            np.testing.assert_array_equal(got[key], want[key], err_msg=f"{key} k={k}")
 
 
 def test_first_contact_rule_equals_the_sticky_ignore_list():

@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 
 import jax.numpy as jnp
+from jax import lax
 from jaxtyping import Array, Bool, Float, Int
 
 
@@ -104,6 +105,8 @@ def points_in_polygons_bits(
     px, py = points[..., :, None, 0], points[..., :, None, 1]
     bits = jnp.left_shift(jnp.uint32(1), slot.astype(jnp.uint32))
     zero = jnp.uint32(0)
+    if points.dtype == jnp.float64:
+        return _bits_scanned(px, py, edges, bits)
     parity = boundary = None
     for start in range(0, slot.shape[-1], _CHUNK):
         e = {k: v[..., None, start : start + _CHUNK] for k, v in edges.items()}
@@ -114,6 +117,36 @@ def points_in_polygons_bits(
         parity = p if parity is None else parity ^ p
         boundary = b if boundary is None else boundary | b
     return parity & ~boundary  # odd crossings and no boundary hit
+
+
+def _bits_scanned(px, py, edges, bits):
+    """`points_in_polygons_bits` with a lax.scan over the chunks: same result, 2x slower, but
+    in float64 (the parity path) XLA takes ~10x longer to compile the unrolled chunks inside
+    the windowed area test (55 s vs 4 s for `_ego_areas_batch` on the fixture scenes)."""
+    zero = jnp.uint32(0)
+    bits = jnp.broadcast_to(bits, edges["ax"].shape)
+    n_edges = bits.shape[-1]
+    n_chunks = -(-n_edges // _CHUNK)
+    pad = n_chunks * _CHUNK - n_edges
+
+    def chunks(x, fill):  # (..., E) -> (n_chunks, ..., 1, chunk); padding edges match no y
+        x = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad)], constant_values=fill)
+        x = x.reshape(x.shape[:-1] + (n_chunks, _CHUNK))
+        return jnp.moveaxis(x, -2, 0)[..., None, :]
+
+    xs = {k: chunks(v, jnp.inf if k == "y_lo" else 0) for k, v in edges.items()}
+    xs["bit"] = chunks(bits, 0)
+
+    def step(carry, e):
+        parity, boundary = carry
+        crossing, on_edge = _crossings(px, py, e)  # (..., N, chunk)
+        parity = parity ^ jnp.bitwise_xor.reduce(jnp.where(crossing, e["bit"], zero), axis=-1)
+        boundary = boundary | jnp.bitwise_or.reduce(jnp.where(on_edge, e["bit"], zero), axis=-1)
+        return (parity, boundary), None
+
+    init = jnp.zeros(jnp.broadcast_shapes(px.shape[:-1], bits.shape[:-1] + (1,)), jnp.uint32)
+    (parity, boundary), _ = lax.scan(step, (init, init), xs)
+    return parity & ~boundary
 
 
 _CHUNK = 32  # edges per reduction, see `points_in_polygons_bits`

@@ -197,14 +197,31 @@ def _near_polygons(
     mask = scene.polygon_vertex_mask[..., None]
     p_lo = jnp.min(jnp.where(mask, scene.polygon_vertices, jnp.inf), axis=-2)[..., None, :, :]
     p_hi = jnp.max(jnp.where(mask, scene.polygon_vertices, -jnp.inf), axis=-2)[..., None, :, :]
-    near = jnp.all(hi[..., None, :] >= p_lo, -1) & jnp.all(lo[..., None, :] <= p_hi, -1)
+    lo, hi = lo[..., None, :], hi[..., None, :]
+    # Per coordinate rather than `all` over the last axis: XLA vectorises this 3x better.
+    near = (hi[..., 0] >= p_lo[..., 0]) & (hi[..., 1] >= p_lo[..., 1])
+    near = near & (lo[..., 0] <= p_hi[..., 0]) & (lo[..., 1] <= p_hi[..., 1])
     return near & (scene.polygon_layer[..., None, :] >= 0)
 
 
+def _pick_polygons(tables: dict[str, Array], b: Int[Array, " W"], near: Bool[Array, "W P"], m: int):
+    """The first m near polygons of each window, gathered from the scene tables (unused
+    slots get the empty polygon P): edge rows (W, m, 9, V), layer, on_route (W, m), and the
+    number of near polygons (W,).
+
+    Why here, on all windows at once, and behind a barrier: gathered inside the per-window
+    function, XLA fuses the gather into the (point, edge) loop, which then runs 1.5x slower.
+    """
+    pick, n_near = _first_true(near, m)
+    rows = lax.optimization_barrier(tables["edges"][b[:, None], pick])
+    return rows, tables["layer"][b[:, None], pick], tables["on_route"][b[:, None], pick], n_near
+
+
 def _window_areas(
-    tables: dict[str, Array],
-    b: Int[Array, ""],
-    near: Bool[Array, " P"],
+    rows: Float[Array, "M 9 V"],
+    layer: Int[Array, " M"],
+    on_route: Bool[Array, " M"],
+    n_near: Int[Array, ""],
     points: Float[Array, "S 6 2"],
     lo: Float[Array, "2"],
     hi: Float[Array, "2"],
@@ -212,8 +229,8 @@ def _window_areas(
 ):
     """`ego_areas` flags of one window of S steps of scene b, testing only what can matter.
 
-    A point outside a polygon's bounding box is not strictly inside it, so only the `near`
-    polygons are tested (at most `budget.polygons`, first in index order). With
+    A point outside a polygon's bounding box is not strictly inside it, so only the near
+    polygons are tested (`rows`: at most `budget.polygons`, first in index order). With
     `budget.edges`, only the edges that can meet a point's crossing ray are tested: the ray
     runs along +x or -x, chosen per polygon as the side with fewer edges (both give the same
     parity off the boundary: the whole line crosses a ring an even number of times), and an
@@ -226,16 +243,12 @@ def _window_areas(
     Returns ((multiple_lanes, non_drivable, oncoming, in_intersection) each (S,), overflow):
     overflow = the window met more polygons or edges than the budget.
     """
-    pick, n_near = _first_true(near, budget.polygons)  # (M,), unused slots -> P (empty)
     # Why no masking of unused slots here: a `where` on the edge terms makes XLA fuse it into
     # the (point, edge) loop, which then runs 10x slower; the tables end in an empty polygon.
-    rows = jnp.moveaxis(tables["edges"][b, pick], -2, 0)  # (keys, M, V)
-    e = {key: rows[i] for i, key in enumerate(_EDGE_KEYS)}
-    layer = tables["layer"][b, pick]
-    on_route = tables["on_route"][b, pick]
+    e = {key: rows[:, i] for i, key in enumerate(_EDGE_KEYS)}  # (M, V) each
     overflow = n_near > budget.polygons
     n_vert = rows.shape[-1]
-    slot = jnp.broadcast_to(jnp.arange(budget.polygons)[:, None], rows[0].shape).reshape(-1)
+    slot = jnp.broadcast_to(jnp.arange(budget.polygons)[:, None], e["ax"].shape).reshape(-1)
     edges = {k: v.reshape(-1) for k, v in e.items()}
     if budget.edges is not None:
         in_band = (e["y_lo"] <= hi[1]) & (e["y_hi"] >= lo[1])
@@ -254,7 +267,10 @@ def _window_areas(
         }
         edges = {k: jnp.concatenate([v, empty[k]])[edge_pick] for k, v in edges.items()}
         slot = jnp.minimum(edge_pick // n_vert, budget.polygons - 1)
-    inside = points_in_polygons_bits(points.reshape(-1, 2), edges, slot)
+    # Why the barrier: without it XLA fuses the computation of the points and the slicing of
+    # the rows into every chunk of the point test; compiling that takes 9 s at 8 polygons.
+    points, edges = lax.optimization_barrier((points.reshape(-1, 2), edges))
+    inside = points_in_polygons_bits(points, edges, slot)
     return _areas_from_bits(inside.reshape(-1, 6), layer, on_route), overflow
 
 
@@ -331,8 +347,10 @@ def ego_areas_culled(
     batched = jax.tree.map(lambda x: x[None], scene)
     points, lo, hi = _window_boxes(states, windows)
     near = _near_polygons(scene, lo, hi)  # (W, P)
-    fn = functools.partial(_window_areas, _polygon_tables(batched), 0, budget=budget)
-    areas, overflow = jax.vmap(fn)(near, points, lo, hi)  # (W, S) each, (W,)
+    b = jnp.zeros(near.shape[:1], jnp.int32)
+    picked = _pick_polygons(_polygon_tables(batched), b, near, budget.polygons)
+    fn = jax.vmap(functools.partial(_window_areas, budget=budget))
+    areas, overflow = fn(*picked, points, lo, hi)  # (W, S) each, (W,)
     return tuple(a.reshape(-1)[:n] for a in areas), jnp.any(overflow)
 
 
@@ -621,8 +639,9 @@ def _ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config
     tables = _polygon_tables(scenes)
 
     def run(budget, index=None):
-        fn = jax.vmap(functools.partial(_window_areas, tables, budget=budget))
-        return fn(*flat) if index is None else fn(*(x[index] for x in flat))
+        b, near, points, lo, hi = flat if index is None else (x[index] for x in flat)
+        picked = _pick_polygons(tables, b, near, budget.polygons)
+        return jax.vmap(functools.partial(_window_areas, budget=budget))(*picked, points, lo, hi)
 
     def finish(areas):  # (n_windows, S) each -> (B, N, T) each
         return tuple(a.reshape(bsz, n, w * s)[..., :t] for a in areas)
