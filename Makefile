@@ -22,9 +22,12 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check cfjax experiments tests benchmarks notebooks
 	$(VENV)/bin/ruff format --check cfjax experiments tests benchmarks notebooks
 
+# The suite is compile-bound and mostly single-threaded: two xdist workers, one test file
+# each at a time (module fixtures and jit caches stay in one process; tests/conftest.py puts
+# the longest files first). The multidevice tests need 8 fake devices in their own process.
 test: $(STAMP)
 	$(MAKE) lint
-	JAX_PLATFORMS=cpu $(PY) -m pytest -q
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 	JAX_PLATFORMS=cpu XLA_FLAGS=--xla_force_host_platform_device_count=8 \
 		$(PY) -m pytest -q -m multidevice
 

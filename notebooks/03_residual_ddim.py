@@ -43,6 +43,7 @@
 # %%
 import dataclasses
 import functools
+import os
 import time
 
 import jax
@@ -101,12 +102,14 @@ print("proposals", proposals_train.shape)
 # %% [markdown]
 # ## 2. A short Flow training
 # 150 Adam steps on batches of 8 scenes x 16 modes; the loss is the eps-MSE above, the
-# timestep drawn uniformly from 0..999 per scene.
+# timestep drawn uniformly from 0..999 per scene. (The test suite sets CFJAX_NOTEBOOK_STEPS
+# to a few steps: it checks that the notebook runs, not what the pictures show.)
 
 # %%
+STEPS = int(os.environ.get("CFJAX_NOTEBOOK_STEPS", 150))
 flow_graph, flow_params = nnx.split(model.flow)
 schedule = diffusion.scaled_linear_schedule(config.flow.num_train_timesteps)
-tx = optax.adam(optax.cosine_decay_schedule(3e-3, 150, alpha=0.05))
+tx = optax.adam(optax.cosine_decay_schedule(3e-3, STEPS, alpha=0.05))
 opt_state = tx.init(flow_params)
 
 
@@ -132,11 +135,11 @@ def flow_step(flow_params, opt_state, idx, key):
 order = np.random.default_rng(0)
 losses = []
 start = time.time()
-for i in range(150):
+for i in range(STEPS):
     idx = jnp.asarray(order.choice(128, 8, replace=False))
     flow_params, opt_state, loss = flow_step(flow_params, opt_state, idx, jax.random.key(i))
     losses.append(float(loss))
-print(f"150 steps in {time.time() - start:.0f} s (the first one compiles)")
+print(f"{STEPS} steps in {time.time() - start:.0f} s (the first one compiles)")
 
 fig, ax = plt.subplots(figsize=(6, 2.4))
 ax.plot(losses)

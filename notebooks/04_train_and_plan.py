@@ -28,6 +28,7 @@
 # %%
 import dataclasses
 import json
+import os
 import pathlib
 import shutil
 import tempfile
@@ -89,6 +90,8 @@ if found and config_root is not None:
     print(f"loaded {found[0]} ({'with' if model_cfg.use_flow else 'without'} the Flow)")
 else:
     folder = pathlib.Path(tempfile.mkdtemp(prefix="cfjax_nb04_"))
+    # 30 steps; the test suite sets CFJAX_NOTEBOOK_STEPS to a few (it checks that this runs).
+    steps = int(os.environ.get("CFJAX_NOTEBOOK_STEPS", 30))
     base = get_config("quickstart")
     config = dataclasses.replace(
         base,
@@ -96,7 +99,7 @@ else:
         data=dataclasses.replace(base.data, path=str(folder / "data"), train_scenes=64,
                                  test_scenes=16),
         model=dataclasses.replace(base.model, use_flow=False),
-        train=dataclasses.replace(base.train, stage1_steps=30, stage2_steps=0, batch_size=8,
+        train=dataclasses.replace(base.train, stage1_steps=steps, stage2_steps=0, batch_size=8,
                                   base_lr=1e-3, log_every=10, checkpoint_every=1000),
         eval=dataclasses.replace(base.eval, num_scenes=16, batch_size=8),
     )  # fmt: skip

@@ -40,3 +40,25 @@ def x64():
 
     with jax.enable_x64(True):
         yield
+
+
+# Files whose tests take longest (measured, `--durations`): the real-model SIGKILL /
+# 2-process and 8-device runs, and the notebooks.
+LONGEST = ("test_real_training.py", "test_real_multidevice.py", "test_notebooks.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run the longest files first, then the other files with a `slow` test, then the rest
+    (file order otherwise kept, and the order of tests within a file too). Under xdist
+    (`make test` runs `-n 2 --dist loadfile --no-loadscope-reorder`) each file goes to one
+    worker in this order, so the long files start at once rather than ending the run on one
+    worker while the other idles."""
+    slow = {item.path.name for item in items if item.get_closest_marker("slow")}
+
+    def rank(item) -> int:
+        name = item.path.name
+        if name in LONGEST:
+            return LONGEST.index(name)
+        return len(LONGEST) + (name not in slow)
+
+    items.sort(key=rank)

@@ -1,5 +1,5 @@
 """The tiniest real ChainFlow-VLA training setup, for the multi-device, 2-process and SIGKILL
-tests (the toy-model versions isolate the infrastructure; these run the real model).
+tests (test_real_multidevice.py, test_real_training.py), which run the real model.
 
 Everything goes through the library: the synthetic world (`cfjax.world.generate`), the grain
 loader, `cfjax.training.chainflow._stage_spec` (the real objectives with online PDM targets,

@@ -8,7 +8,12 @@ Stage I trains the encoder's LoRA weights, the Chain and the scorer with online 
 `real_chainflow.py`, in two worker processes run side by side (one per mesh; 2 cores).
 Like the other real-model tests, the workers compile at XLA backend optimisation level 0
 (both meshes alike) to halve the compile time.
-Marked `multidevice` to run with the other mesh tests (`make test`'s second pytest process).
+The workers get their 8 fake devices from their own XLA_FLAGS, so this test needs no
+8-device pytest process: it runs in the main `pytest -q` (beside other tests under xdist)
+rather than in `make test`'s `-m multidevice` process, which holds the in-process mesh tests.
+It subsumes the toy-model 8-device test (formerly test_multidevice_training.py): same
+losses and parameters to float tolerance, and a parameter really split over fsdp (here a
+frozen one in stage I and a trainable one in stage II).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import numpy as np
 import pytest
 import real_chainflow as R
 
-pytestmark = [pytest.mark.multidevice, pytest.mark.slow]
+pytestmark = pytest.mark.slow
 HERE = pathlib.Path(__file__).parent
 
 
@@ -70,6 +75,11 @@ def test_real_chainflow_eight_devices_equal_one_device(tmp_path):
             [eight[f"p{j}"] for j in range(n)], [one[f"p{j}"] for j in range(n)], paths,
             rtol=1e-5, atol=1e-5, lr_sum=R.lr_sum(config, 2),
         )  # fmt: skip
-    # The patch embedding (2**14 weights, frozen in stage I) really is split over fsdp.
-    assert int(np.load(tmp_path / "eight" / "stage1.npz")["frozen_fsdp_split"]) >= 1
-    assert int(np.load(tmp_path / "one" / "stage1.npz")["frozen_fsdp_split"]) == 0
+    # The patch embedding (2**14 weights) really is split over fsdp: frozen in stage I,
+    # trained (with its AdamW state) in stage II.
+    eight = [np.load(tmp_path / "eight" / f"stage{s}.npz") for s in (1, 2)]
+    one = [np.load(tmp_path / "one" / f"stage{s}.npz") for s in (1, 2)]
+    assert int(eight[0]["frozen_fsdp_split"]) >= 1
+    assert int(eight[1]["trainable_fsdp_split"]) >= 1
+    for z in one:
+        assert int(z["frozen_fsdp_split"]) == int(z["trainable_fsdp_split"]) == 0

@@ -2,17 +2,19 @@
 processes: a SIGKILL mid-run then resume is bitwise equal to an uninterrupted run, and two
 jax.distributed processes (gloo on CPU) equal one process fed the same global batches.
 
-The toy-model versions (test_training_loop.py, test_distributed.py) isolate the
-infrastructure; these run `real_train_worker.py`, i.e. `loop.run_stage` on the library's stage
-spec (`chainflow._stage_spec`) for the tiny model and world of `real_chainflow.py`.
+These run `real_train_worker.py`, i.e. `loop.run_stage` on the library's stage spec
+(`chainflow._stage_spec`) for the tiny model and world of `real_chainflow.py`; they subsume
+the toy-model SIGKILL and 2-process tests that used to live in test_training_loop.py and
+test_distributed.py (same properties, same checks, with the real data loader and model).
 
-Tracing and compiling the real train step dominate the cost (about a minute of CPU per
+Tracing and compiling the real train step dominate the cost (about half a minute of CPU per
 process), so one set of runs serves both tests: the 1-process reference is fed the global
 batches of the 2-process run (`real_chainflow.ConcatenatedShards`), and the killed run is fed
-the same. The workers share a persistent XLA compilation cache (the resumed process loads
-the executables) and compile at backend optimisation level 0; both sides of every comparison
-use the same flags, and the properties tested are about state, data and collectives, not code
-generation.
+the same. The workers share a persistent XLA compilation cache and compile at backend
+optimisation level 0; both sides of every comparison use the same flags, and the properties
+tested are about state, data and collectives, not code generation. The run to be killed
+starts once the reference has finished, so that it and its resumed process load the
+reference's executables from the cache instead of compiling them again.
 """
 
 from __future__ import annotations
@@ -68,13 +70,16 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """All runs of both tests, started together: the 2-process run, its 1-process reference
-    and the run to be killed; once that one has its first checkpoint, SIGKILL; then resume."""
+    """All runs of both tests: the 2-process run and its 1-process reference together; once
+    the reference is done, the run to be killed (same computation as the reference, so its
+    executables come from the shared cache); once that one has its first checkpoint, SIGKILL;
+    then resume."""
     root = tmp_path_factory.mktemp("real_training")
     R.make_dataset(root / "data")
     port = _free_port()
     two = [_worker(root, "two", "--distributed", str(port), str(i), "2") for i in range(2)]
     ref = _worker(root, "ref", "--halves", "2")
+    _finish(ref)
     victim = _worker(root, "killed", "--halves", "2", "--pause", "1.0")
     checkpoints = root / "killed" / "stage1" / "checkpoints"
     deadline = time.time() + 600
@@ -88,7 +93,7 @@ def runs(tmp_path_factory):
     victim.wait(timeout=30)
     killed = {"alive_at_kill": alive, "returncode": victim.returncode}
     killed["final_before_resume"] = (root / "killed" / "final.npz").exists()
-    for p in two + [ref]:
+    for p in two:
         _finish(p)
     killed["resume_log"] = _finish(_worker(root, "killed", "--halves", "2"))
     return root, killed
