@@ -104,26 +104,29 @@ def points_in_polygons_bits(
     """
     px, py = points[..., :, None, 0], points[..., :, None, 1]
     bits = jnp.left_shift(jnp.uint32(1), slot.astype(jnp.uint32))
-    zero = jnp.uint32(0)
     if points.dtype == jnp.float64:
         return _bits_scanned(px, py, edges, bits)
     parity = boundary = None
     for start in range(0, slot.shape[-1], _CHUNK):
         e = {k: v[..., None, start : start + _CHUNK] for k, v in edges.items()}
-        crossing, on_edge = _crossings(px, py, e)  # (..., N, chunk)
-        bit = bits[..., None, start : start + _CHUNK]
-        p = jnp.bitwise_xor.reduce(jnp.where(crossing, bit, zero), axis=-1)
-        b = jnp.bitwise_or.reduce(jnp.where(on_edge, bit, zero), axis=-1)
+        p, b = _chunk_bits(px, py, e, bits[..., None, start : start + _CHUNK])
         parity = p if parity is None else parity ^ p
         boundary = b if boundary is None else boundary | b
     return parity & ~boundary  # odd crossings and no boundary hit
+
+
+def _chunk_bits(px, py, e, bit) -> tuple[Int[Array, "... N"], Int[Array, "... N"]]:
+    """(crossing parity, boundary) words of the points against one chunk of <= 32 edges."""
+    zero = jnp.uint32(0)
+    crossing, on_edge = _crossings(px, py, e)  # (..., N, chunk)
+    parity = jnp.bitwise_xor.reduce(jnp.where(crossing, bit, zero), axis=-1)
+    return parity, jnp.bitwise_or.reduce(jnp.where(on_edge, bit, zero), axis=-1)
 
 
 def _bits_scanned(px, py, edges, bits):
     """`points_in_polygons_bits` with a lax.scan over the chunks: same result, 2x slower, but
     in float64 (the parity path) XLA takes ~10x longer to compile the unrolled chunks inside
     the windowed area test (55 s vs 4 s for `_ego_areas_batch` on the fixture scenes)."""
-    zero = jnp.uint32(0)
     bits = jnp.broadcast_to(bits, edges["ax"].shape)
     n_edges = bits.shape[-1]
     n_chunks = -(-n_edges // _CHUNK)
@@ -138,11 +141,8 @@ def _bits_scanned(px, py, edges, bits):
     xs["bit"] = chunks(bits, 0)
 
     def step(carry, e):
-        parity, boundary = carry
-        crossing, on_edge = _crossings(px, py, e)  # (..., N, chunk)
-        parity = parity ^ jnp.bitwise_xor.reduce(jnp.where(crossing, e["bit"], zero), axis=-1)
-        boundary = boundary | jnp.bitwise_or.reduce(jnp.where(on_edge, e["bit"], zero), axis=-1)
-        return (parity, boundary), None
+        p, b = _chunk_bits(px, py, e, e["bit"])
+        return (carry[0] ^ p, carry[1] | b), None
 
     init = jnp.zeros(jnp.broadcast_shapes(px.shape[:-1], bits.shape[:-1] + (1,)), jnp.uint32)
     (parity, boundary), _ = lax.scan(step, (init, init), xs)
