@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import load_fixture
+from fixture_config import chainflow_config
 from flax import nnx
 
 from cfjax.kinematics import rollout_bicycle_chain, rollout_unicycle
@@ -16,11 +17,6 @@ from cfjax.models.encoder import EgoEncoder
 from cfjax.models.layers import count_params
 from cfjax.models.losses import trajectory_loss
 
-# The fixtures' configuration (README "Fixture config"); e2e uses 1 refiner head.
-FIXTURE = ChainConfig(
-    d_model=64, d_ffn=256, num_heads=4, num_modes=8, num_poses=8, num_refiner_layers=2,
-    refiner_num_heads=4,
-)  # fmt: skip
 SMALL = ChainConfig(
     d_model=16, d_ffn=32, num_heads=2, num_modes=3, num_poses=4, num_refiner_layers=1,
     refiner_num_heads=2,
@@ -80,13 +76,14 @@ def apply(module, *args, **kwargs):
 @pytest.fixture(scope="module")
 def ar_fixture():
     z = load_fixture("chainflow_official/ar_decoder.npz")
-    decoder = abstract(lambda: ARDecoder(FIXTURE, rngs=nnx.Rngs(0)))
+    config = chainflow_config(z).chain
+    decoder = abstract(lambda: ARDecoder(config, rngs=nnx.Rngs(0)))
     tc.load_ar_decoder(decoder, tc.fixture_state_dict(z))
-    return z, decoder
+    return z, decoder, config
 
 
 def test_ar_decoder_parity(ar_fixture):
-    z, decoder = ar_fixture
+    z, decoder, config = ar_fixture
     inputs = (z["input/traj_tokens"], z["input/scene_features"], z["input/ego_status_last"])
     out = apply(decoder, *inputs)
     checks = {
@@ -105,14 +102,14 @@ def test_ar_decoder_parity(ar_fixture):
     # The poses are the Chain integrator's rollout of the clamped controls.
     speed0 = initial_speed(jnp.asarray(z["input/ego_status_last"]), 3)[:, None]
     np.testing.assert_allclose(
-        out.poses, rollout_unicycle(speed0, out.controls, FIXTURE.dt)[0], atol=1e-5
+        out.poses, rollout_unicycle(speed0, out.controls, config.dt)[0], atol=1e-5
     )
     no_ego = apply(decoder, *inputs[:2], None)
     assert_parity(no_ego.poses, z["output/poses_no_ego_status"], name="poses_no_ego_status")
 
 
 def test_ar_decoder_param_count_and_loader_is_strict(ar_fixture):
-    z, decoder = ar_fixture
+    z, decoder, _ = ar_fixture
     sd = tc.fixture_state_dict(z)
     assert count_params(decoder) == sum(v.size for v in sd.values())
     assert tc.unmatched_keys(sd, tc.ar_decoder_map()) == []
@@ -130,13 +127,17 @@ def test_ar_decoder_param_count_and_loader_is_strict(ar_fixture):
 def test_chain_e2e_parity():
     z = load_fixture("chainflow_official/e2e_heads.npz")
     sd = tc.fixture_state_dict(z)
-    config = ChainConfig(**{**FIXTURE.__dict__, "refiner_num_heads": 1})
+    config = chainflow_config(z).chain
     chain = tc.load_chain(abstract(lambda: Chain(config, rngs=nnx.Rngs(0))), sd)
-    ego = tc.load_ego_encoder(abstract(lambda: EgoEncoder(64, rngs=nnx.Rngs(0))), sd)
+    ego = tc.load_ego_encoder(abstract(lambda: EgoEncoder(config.d_model, rngs=nnx.Rngs(0))), sd)
     chain_keys = [k for k in sd if k.startswith("trajectory_decoder.") and "diffusion" not in k]
     assert count_params(chain) == sum(sd[k].size for k in chain_keys)
     assert (
-        tc.unmatched_keys({k: sd[k] for k in chain_keys}, tc.chain_map(2), "trajectory_decoder.")
+        tc.unmatched_keys(
+            {k: sd[k] for k in chain_keys},
+            tc.chain_map(config.num_refiner_layers),
+            "trajectory_decoder.",
+        )
         == []
     )
     ego_token = apply(ego, z["input/ego_status_last"])

@@ -9,19 +9,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import load_fixture
+from fixture_config import chainflow_config, meta_config, tiny_encoder
 from flax import nnx
 
 from cfjax.models import chainflow as cf
 from cfjax.models import convert
 from cfjax.models import torch_convert as tc
-from cfjax.models.encoder import EncoderConfig
 from cfjax.training.objectives import stage_one_loss
 
-# The release's config does not size the image backbone, which the fixture bypasses: a tiny one.
-TINY_ENCODER = EncoderConfig(
-    image_size=(28, 28), patch_size=14, width=32, depth=1, num_heads=2, num_registers=1,
-    num_views=1, d_model=64, lora_rank=2,
-)  # fmt: skip
 BEV_CHANNELS, BEV_SIZE, VLM_DIM = 3, 16, 24
 
 
@@ -37,7 +32,7 @@ def assert_parity(got, want, tol, name):
 def official():
     z = load_fixture("chainflow_official/e2e_heads.npz")
     sd = tc.fixture_state_dict(z)
-    config = convert.config_from_official(str(z["meta/config_json"]), encoder=TINY_ENCODER)
+    config = chainflow_config(z, encoder=tiny_encoder(z))
     return z, sd, config, convert.load_chainflow(sd, config)
 
 
@@ -49,14 +44,18 @@ def _chain_stages(model_state, graphdef, ego_status, scene):
 
 def test_e2e_parity_with_the_official_heads(official):
     z, sd, config, model = official
-    assert config.flow.honour_vlm_mask is False and config.num_modes == 8
-    assert config.chain.refiner_num_heads == config.scorer.num_heads == 1
+    meta = meta_config(z)
+    assert config.flow.honour_vlm_mask is False
+    assert config.num_modes == meta["proposal_num"]
+    assert config.chain.refiner_num_heads == config.scorer.num_heads == meta["refiner_num_heads"]
     graphdef, state = nnx.split(model)
     scene = jnp.asarray(z["input/scene_features"])
     ego_status = jnp.asarray(z["input/ego_status_last"])
 
+    steps = config.ddim_steps  # the fixture's diffusion_num_inference_steps
+
     def plan(s, scene, ego_status, noise, vlm_hidden):
-        return nnx.merge(graphdef, s).plan_from_tokens(scene, ego_status, noise, 4, vlm_hidden)
+        return nnx.merge(graphdef, s).plan_from_tokens(scene, ego_status, noise, steps, vlm_hidden)
 
     noise = jnp.asarray(z["inter/diffusion_initial_noise"])
     out = jax.jit(plan)(state, scene, ego_status, noise, jnp.asarray(z["input/vlm_hidden_state"]))

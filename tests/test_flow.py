@@ -123,7 +123,8 @@ def test_loader_rejects_bad_state_dicts():
     with pytest.raises(ValueError, match="unexpected"):
         flow_from_state_dict({**params, "extra.weight": np.zeros(3)}, cfg)
     bad = dict(params)
-    bad["blocks.0.ffn.0.weight"] = np.zeros((255, 64), np.float32)
+    rows, cols = params["blocks.0.ffn.0.weight"].shape
+    bad["blocks.0.ffn.0.weight"] = np.zeros((rows - 1, cols), np.float32)
     with pytest.raises(ValueError, match="blocks.0.ffn.0.weight"):
         flow_from_state_dict(bad, cfg)
     prefixed = {f"trajectory_decoder.diffusion_decoder.{k}": v for k, v in params.items()}

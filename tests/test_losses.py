@@ -2,29 +2,37 @@
 
 from __future__ import annotations
 
+import re
+
 import jax
 import numpy as np
 import pytest
 from conftest import load_fixture
+from fixture_config import meta_config_at
 from test_chain import fast_jit
 
 from cfjax.models import losses as L
 from cfjax.models.scorer import HEAD_NAMES
 
 TOL = dict(rtol=1e-5, atol=1e-6)
+LOSSES = "chainflow_official/losses.npz"
 
 
 @pytest.fixture(scope="module")
 def z():
-    return load_fixture("chainflow_official/losses.npz")
+    return load_fixture(LOSSES)
 
 
 def _logits(z):
     return np.stack([z[f"input/logit/{h}"] for h in HEAD_NAMES], -1)
 
 
-@pytest.mark.parametrize("prev_weight", [0.0, 0.5])
-@pytest.mark.parametrize("inter_weight", [0.0, 0.3])
+# The weight cases the fixture was made with (its own meta/config_json).
+_CASES = meta_config_at(LOSSES) or {"prev_weight_cases": [0.0], "inter_weight_cases": [0.0]}
+
+
+@pytest.mark.parametrize("prev_weight", _CASES["prev_weight_cases"])
+@pytest.mark.parametrize("inter_weight", _CASES["inter_weight_cases"])
 def test_trajectory_loss_parity(z, prev_weight, inter_weight):
     out = L.trajectory_loss(
         z["input/proposal_list"], z["input/target_trajectory"], None, prev_weight, inter_weight
@@ -35,15 +43,27 @@ def test_trajectory_loss_parity(z, prev_weight, inter_weight):
         np.testing.assert_allclose(getattr(out, field), z[key + field], **TOL, err_msg=field)
 
 
+def _long_target_cases(z) -> list[tuple[float, float, str]]:
+    """(prev_weight, inter_weight, key prefix) of every long-target case in the fixture."""
+    found = []
+    for k in z:
+        m = re.fullmatch(r"output/traj_long_pw([0-9.]+)_iw([0-9.]+)/trajectory_loss", k)
+        if m:
+            found.append((float(m[1]), float(m[2]), k.removesuffix("trajectory_loss")))
+    assert found, "the losses fixture has no long-target case"
+    return found
+
+
 def test_long_target_and_diversity_parity(z):
-    out = L.trajectory_loss(
-        z["input/proposal_list"], z["input/target_trajectory"],
-        z["input/target_trajectory_long"], 0.5, 0.3,
-    )  # fmt: skip
-    key = "output/traj_long_pw0.5_iw0.3/"
-    np.testing.assert_allclose(out.loss, z[key + "trajectory_loss"], **TOL)
-    for field in ("min_loss0", "inter_loss0", "min_loss", "inter_loss"):
-        np.testing.assert_allclose(getattr(out, field), z[key + field], **TOL, err_msg=field)
+    for prev_weight, inter_weight, key in _long_target_cases(z):
+        out = L.trajectory_loss(
+            z["input/proposal_list"], z["input/target_trajectory"],
+            z["input/target_trajectory_long"], prev_weight, inter_weight,
+        )  # fmt: skip
+        np.testing.assert_allclose(out.loss, z[key + "trajectory_loss"], **TOL)
+        for field in ("min_loss0", "inter_loss0", "min_loss", "inter_loss"):
+            got = getattr(out, field)
+            np.testing.assert_allclose(got, z[key + field], **TOL, err_msg=key + field)
     last = z["input/proposal_list"][-1]
     np.testing.assert_allclose(L.diversity(last), z["output/diversity_loss_last"], **TOL)
     dup = L.diversity(z["input/proposals_with_duplicate"])

@@ -20,10 +20,10 @@ from __future__ import annotations
 
 import os
 import pathlib
-import subprocess
 import sys
 
 import numpy as np
+import procs
 import pytest
 import real_chainflow as R
 
@@ -31,7 +31,7 @@ pytestmark = pytest.mark.slow
 HERE = pathlib.Path(__file__).parent
 
 
-def _worker(tmp_path: pathlib.Path, which: str) -> subprocess.Popen:
+def _worker(workers: procs.Workers, tmp_path: pathlib.Path, which: str) -> procs.Worker:
     env = dict(
         os.environ,
         JAX_PLATFORMS="cpu",
@@ -40,21 +40,16 @@ def _worker(tmp_path: pathlib.Path, which: str) -> subprocess.Popen:
         "--xla_llvm_disable_expensive_passes=true",
     )
     cmd = [sys.executable, str(HERE / "real_multidevice_worker.py"), str(tmp_path / "data")]
-    return subprocess.Popen(
-        cmd + [str(tmp_path / which), which],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    return workers.start(f"{which}-device-mesh worker", cmd + [str(tmp_path / which), which], env)
 
 
 def test_real_chainflow_eight_devices_equal_one_device(tmp_path):
     R.make_dataset(tmp_path / "data")
-    procs = {which: _worker(tmp_path, which) for which in ("one", "eight")}
-    for p in procs.values():
-        out, _ = p.communicate(timeout=900)
-        assert p.returncode == 0, out[-4000:]
+    with procs.Workers() as workers:
+        started = [_worker(workers, tmp_path, which) for which in ("one", "eight")]
+        for w in started:
+            # Generous: two workers compile side by side on a possibly busy machine.
+            workers.finish(w, timeout=1800)
     config = R.run_config(tmp_path / "data", tmp_path / "one", stage1=2, stage2=2)
     for stage in (1, 2):
         one = np.load(tmp_path / "one" / f"stage{stage}.npz")

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import load_fixture
+from fixture_config import chainflow_config
 from flax import nnx
 from test_chain import abstract, apply, assert_parity, build, fast_jit, normal
 
@@ -21,24 +22,18 @@ from cfjax.models.scorer import (
     selection_score,
 )
 
-FIXTURE = ScorerConfig(d_model=64, d_ffn=256, num_poses=8, num_heads=4, num_layers=2)
-EXT = ScorerConfig(
-    **{**FIXTURE.__dict__, "mode_attention": True, "mode_attention_heads": 4,
-       "serial_vlm_context": True, "vlm_dim": 96}
-)  # fmt: skip
 SMALL = ScorerConfig(d_model=16, d_ffn=32, num_poses=4, num_heads=2, num_layers=1)
 
 
+# Each fixture's scorer is sized from its own meta/config_json; e2e_heads keeps its scorer
+# under the model-level prefix.
 @pytest.mark.parametrize(
-    "name, config, prefix",
-    [
-        ("score_decoder", FIXTURE, ""),
-        ("score_decoder_ext", EXT, ""),
-        ("e2e_heads", ScorerConfig(**{**FIXTURE.__dict__, "num_heads": 1}), "score_decoder."),
-    ],
+    "name, prefix",
+    [("score_decoder", ""), ("score_decoder_ext", ""), ("e2e_heads", "score_decoder.")],
 )
-def test_scorer_parity(name, config, prefix):
+def test_scorer_parity(name, prefix):
     z = load_fixture(f"chainflow_official/{name}.npz")
+    config = chainflow_config(z).scorer
     sd = tc.fixture_state_dict(z)
     scorer = tc.load_scorer(abstract(lambda: Scorer(config, rngs=nnx.Rngs(0))), sd, prefix)
     own = {k: v for k, v in sd.items() if k.startswith(prefix)}
