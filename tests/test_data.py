@@ -24,7 +24,7 @@ from cfjax.data import (
     write_shard,
 )
 from cfjax.data import shards as shards_mod
-from cfjax.world import WorldConfig, generate_scenes
+from cfjax.world import CHANNELS, WorldConfig, generate_scenes
 from cfjax.world.generate import GenerateArgs, generate_dataset
 
 
@@ -33,13 +33,28 @@ def records():
     return generate_scenes(0, "test", range(12), WorldConfig())
 
 
+def write_set(root, split, parts, seed=0, world=None):
+    """A data set folder as the generator lays it out: root/split/shard_*.cfs + manifest."""
+    world = world or WorldConfig().to_dict()
+    meta = {"world": world, "seed": seed, "split": split, "bev_channels": list(CHANNELS)}
+    d = os.path.join(root, split)
+    os.makedirs(d, exist_ok=True)
+    files = {}
+    for k, part in enumerate(parts):
+        write_shard(os.path.join(d, f"shard_{k:05d}.cfs"), part, meta)
+        files[f"shard_{k:05d}.cfs"] = len(part)
+    entry = {"scenes": sum(files.values()), "shards": len(files), "files": files}
+    manifest = {"schema_version": 1, "seed": seed, "world": world,
+                "bev_channels": list(CHANNELS), "splits": {split: entry}}  # fmt: skip
+    with open(os.path.join(root, "manifest.json"), "w") as fh:
+        json.dump(manifest, fh)
+    return d
+
+
 @pytest.fixture(scope="module")
 def split_dir(tmp_path_factory, records):
-    d = tmp_path_factory.mktemp("split")
-    meta = {"world": WorldConfig().to_dict()}
-    write_shard(str(d / "shard_00000.cfs"), records[:7], meta)
-    write_shard(str(d / "shard_00001.cfs"), records[7:], meta)
-    return str(d)
+    root = tmp_path_factory.mktemp("set")
+    return write_set(str(root), "test", [records[:7], records[7:]])
 
 
 def _bits(a):
@@ -142,7 +157,7 @@ def test_corrupted_byte_names_field(tmp_path, records):
         reader.read(1)
     # Skip mode counts and reports it; the other scenes stay.
     with pytest.warns(UserWarning, match="skipped 1 bad scenes of 3"):
-        source = SceneSource(path, on_error="skip")
+        source = SceneSource(path, on_bad_scene="skip")
     assert len(source) == 2 and "vlm_hidden" in source.skipped[0]
     assert [int(source[i]["scene_id"]) for i in range(2)] == [
         int(records[0]["scene_id"]),

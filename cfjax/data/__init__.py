@@ -3,7 +3,7 @@
 - schema: `FIELDS`, `SCHEMA_VERSION`, `validate_record` and the `DataError` family.
 - shards: `write_shard`, `ShardReader` (indexed records with per-field CRC32).
 - loader: `SceneSource`, `make_dataset`, `make_iterator`, `pad_scene`, `PadConfig`,
-  `batch_spec`, `to_pdm_scene`.
+  `batch_spec`, `to_pdm_scene`, `read_manifest` (a data set's manifest, checked).
 """
 
 from cfjax.data.loader import (
@@ -13,6 +13,7 @@ from cfjax.data.loader import (
     make_dataset,
     make_iterator,
     pad_scene,
+    read_manifest,
     shard_paths,
     to_pdm_scene,
 )
@@ -22,6 +23,8 @@ from cfjax.data.schema import (
     CorruptShardError,
     DataError,
     FieldShapeError,
+    IncompleteDatasetError,
+    MismatchedShardError,
     MissingFieldError,
     NonFiniteError,
     SchemaVersionError,
@@ -36,6 +39,7 @@ __all__ = [
     "make_dataset",
     "make_iterator",
     "pad_scene",
+    "read_manifest",
     "shard_paths",
     "to_pdm_scene",
     "FIELDS",
@@ -43,6 +47,8 @@ __all__ = [
     "CorruptShardError",
     "DataError",
     "FieldShapeError",
+    "IncompleteDatasetError",
+    "MismatchedShardError",
     "MissingFieldError",
     "NonFiniteError",
     "SchemaVersionError",

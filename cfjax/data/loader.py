@@ -7,33 +7,93 @@ fixed-size padding with masks at batch time (static shapes for jit).
     it.set_state(state)              # resumes at the same element
     scene = to_pdm_scene(batch)      # the PDM score's input
 
+A split folder (OUT/train) is read only as part of a complete data set: OUT/manifest.json
+must exist (the generator writes it last) and list exactly the shards present, and every
+shard's meta (schema version, seed, split, world config, BEV channels) must agree with it and
+with the other shards; scene ids must not repeat. A glob or a list of shard files is a
+hand-picked selection: no completeness check, but the same agreement checks (with the
+manifest of their data set when there is one).
+
 Bad data raises the `cfjax.data.schema.DataError` subclass that names file, scene and field;
-with `on_error="skip"` every record is checked when the source opens, bad ones are left out,
-and `source.skipped` lists them (also reported through `warnings`).
+with `on_bad_scene="skip"` every record is checked when the source opens, bad ones are left
+out, counted in `source.num_skipped`, listed in `source.skipped` and reported through
+`warnings` (the iterator of `make_iterator` carries the same as `skipped_scenes` /
+`num_skipped_scenes`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import glob
+import json
+import math
 import os
+import typing
 import warnings
+from typing import Literal
 
 import grain
+import jax
 import ml_dtypes
 import numpy as np
 
-from cfjax.data.schema import DataError, FieldShapeError
+from cfjax.data.schema import (
+    SCHEMA_VERSION,
+    DataError,
+    FieldShapeError,
+    IncompleteDatasetError,
+    MismatchedShardError,
+    NonFiniteError,
+    SchemaVersionError,
+)
 from cfjax.data.shards import ShardReader
 from cfjax.metrics.scene import NUM_OBSERVATION_STEPS, PDMScene
+
+MANIFEST = "manifest.json"
+BadScene = Literal["raise", "skip"]
+_REGENERATE = "regenerate it (python -m cfjax.world.generate --out {root} --overwrite ...)"
+
+
+def read_manifest(root: str) -> dict:
+    """The manifest of the data set at `root`, which must exist (it marks a complete set)
+    and carry this cfjax's schema version."""
+    path = os.path.join(root, MANIFEST)
+    try:
+        with open(path) as fh:
+            manifest = json.load(fh)
+    except FileNotFoundError:
+        raise IncompleteDatasetError(
+            path, "-", "manifest", "missing: the data set is incomplete (an interrupted "
+            "generator or copy?) or not a cfjax data set; " + _REGENERATE.format(root=root)
+        ) from None  # fmt: skip
+    except ValueError as err:
+        raise IncompleteDatasetError(path, "-", "manifest", f"not valid JSON ({err}); "
+                                     + _REGENERATE.format(root=root)) from None  # fmt: skip
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("splits"), dict):
+        raise IncompleteDatasetError(path, "-", "splits", "the manifest has no 'splits' table; "
+                                     + _REGENERATE.format(root=root))  # fmt: skip
+    if manifest.get("schema_version") != SCHEMA_VERSION:
+        raise SchemaVersionError(
+            path, "-", "schema_version", f"data set has schema v{manifest.get('schema_version')}"
+            f", this cfjax reads v{SCHEMA_VERSION}; " + _REGENERATE.format(root=root)
+        )  # fmt: skip
+    return manifest
 
 
 def shard_paths(path: str | list[str]) -> list[str]:
     """Shard files of a split directory (sorted), a glob, or a list of files."""
     if isinstance(path, (list, tuple)):
+        if not path:
+            raise FileNotFoundError("shard_paths: an empty list of shard files")
         return [str(p) for p in path]
     if os.path.isdir(path):
         files = sorted(glob.glob(os.path.join(path, "*.cfs")))
+        if not files and os.path.exists(os.path.join(path, MANIFEST)):
+            raise FileNotFoundError(
+                f"{path!r} is a data set's root folder; pass one of its splits, e.g. "
+                f"{os.path.join(path, 'train')!r}"
+            )
     else:
         files = sorted(glob.glob(path))
     if not files:
@@ -41,47 +101,255 @@ def shard_paths(path: str | list[str]) -> list[str]:
     return files
 
 
+def _flatten(d, prefix: str = "") -> dict:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out = {}
+    for k in sorted(d):
+        out.update(_flatten(d[k], f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def _facts(meta: dict, schema_version) -> dict:
+    """What every shard of one data set shares, flattened ('world.bev.size', ...)."""
+    facts = {"schema_version": schema_version}
+    for key in ("seed", "split", "bev_channels"):
+        facts[key] = meta.get(key, "<absent>")
+    facts.update(_flatten(meta.get("world", "<absent>"), "world"))
+    return facts
+
+
+def _first_difference(got: dict, want: dict) -> str | None:
+    for key in list(want) + [k for k in got if k not in want]:
+        if got.get(key, "<absent>") != want.get(key, "<absent>"):
+            return key
+    return None
+
+
 class SceneSource:
     """grain random-access source over the scenes of several shard files.
 
     Element i is a dict of unpadded numpy arrays (`cfjax.data.schema.FIELDS`).
-    on_error: "raise" (default) or "skip" (checks every record up front, counts and reports).
+    path: a split folder of a complete data set (OUT/train), a glob or a list of shard files.
+    on_bad_scene: "raise" (default) or "skip": check every record up front, leave out the bad
+        ones (and shards whose header cannot be read), count and report them.
+    check: validate every record read against the schema and the data set's BEV size and
+        VLM width (on by default; checksums are verified either way).
     """
 
-    def __init__(self, path: str | list[str], on_error: str = "raise"):
-        if on_error not in ("raise", "skip"):
-            raise ValueError(f"SceneSource: on_error must be 'raise' or 'skip', got {on_error!r}")
-        self.on_error = on_error
-        self.readers = [ShardReader(p) for p in shard_paths(path)]
+    def __init__(self, path: str | list[str], on_bad_scene: BadScene = "raise", check: bool = True):
+        if on_bad_scene not in ("raise", "skip"):
+            raise ValueError(
+                f"SceneSource: on_bad_scene must be 'raise' or 'skip', got {on_bad_scene!r}"
+            )
+        self.on_bad_scene, self.check = on_bad_scene, bool(check)
+        files = shard_paths(path)
         self.skipped: list[str] = []
-        index = []
+        self.num_skipped = 0
+        self.manifest, self.split, root = self._find_manifest(path, files)
+        listed = self._split_entry().get("files")
+        listed = listed if isinstance(listed, dict) else None
+        whole = not isinstance(path, (list, tuple)) and os.path.isdir(path)
+        if whole:
+            self._check_complete(files, listed, root)
+        self.readers = []
+        for p in files:
+            try:
+                self.readers.append(ShardReader(p))
+            except DataError as err:
+                if on_bad_scene == "raise":
+                    raise
+                lost = (listed or {}).get(os.path.basename(p), 0)
+                self.skipped.append(f"{err} (whole shard left out, {lost or 'unknown'} scenes)")
+                self.num_skipped += lost
+        self._check_agreement(whole)
+        self.meta = self._meta()
+        self.bev_size, self.bev_channels, self.vlm_dim = self._sizes()
+        index, total = [], self.num_skipped
         for r, reader in enumerate(self.readers):
-            if on_error == "raise":
+            total += len(reader)
+            if on_bad_scene == "raise":
                 reader.check_size()
                 index.extend((r, i) for i in range(len(reader)))
                 continue
             for i in range(len(reader)):
                 try:
-                    reader.read(i)
+                    self._check_record(reader.read(i), reader.path, reader.scene_ids[i])
                     index.append((r, i))
                 except DataError as err:
                     self.skipped.append(str(err))
+                    self.num_skipped += 1
         if self.skipped:
+            shown = "; ".join(self.skipped[:3])
+            more = f"; and {len(self.skipped) - 3} more" if len(self.skipped) > 3 else ""
             warnings.warn(
-                f"SceneSource skipped {len(self.skipped)} bad scenes of "
-                f"{len(index) + len(self.skipped)}; first: {self.skipped[0]}",
+                f"SceneSource skipped {self.num_skipped} bad scenes of {total}: {shown}{more}",
                 stacklevel=2,
             )
         self.index = np.asarray(index, np.int64).reshape(-1, 2)
-        metas = [rd.meta for rd in self.readers]
-        self.meta = metas[0] if metas else {}
+
+    def _split_entry(self) -> dict:
+        """The manifest's table of this split ({} without a manifest)."""
+        entry = (self.manifest or {}).get("splits", {}).get(self.split)
+        return entry if isinstance(entry, dict) else {}
+
+    @staticmethod
+    def _find_manifest(path, files: list[str]):
+        """(manifest or None, split name, data set root) of the files' data set."""
+        dirs = {os.path.dirname(os.path.abspath(f)) for f in files}
+        if len(dirs) != 1:
+            return None, None, None
+        split_dir = dirs.pop()
+        root, split = os.path.dirname(split_dir), os.path.basename(split_dir)
+        if isinstance(path, (list, tuple)) or not os.path.isdir(path):
+            # A hand-picked selection: use its data set's manifest when there is one.
+            if not os.path.exists(os.path.join(root, MANIFEST)):
+                return None, split, root
+        manifest = read_manifest(root)
+        if split not in manifest["splits"]:
+            raise IncompleteDatasetError(
+                os.path.join(root, MANIFEST), "-", "splits", f"no split {split!r} (it lists "
+                f"{sorted(manifest['splits'])}): {split_dir} is not part of this data set; "
+                + _REGENERATE.format(root=root)
+            )  # fmt: skip
+        return manifest, split, root
+
+    def _check_complete(self, files: list[str], listed, root) -> None:
+        if self.manifest is None:
+            return
+        entry = self._split_entry()
+        split_dir = os.path.dirname(os.path.abspath(files[0]))
+        names = [os.path.basename(f) for f in files]
+        if isinstance(listed, dict):
+            for name in listed:
+                if name not in names:
+                    raise IncompleteDatasetError(
+                        os.path.join(split_dir, name), "all", "-", "listed in the manifest "
+                        "but missing; " + _REGENERATE.format(root=root)
+                    )  # fmt: skip
+            for name in names:
+                if name not in listed:
+                    raise IncompleteDatasetError(
+                        os.path.join(split_dir, name), "all", "-", "not in the manifest (a "
+                        "shard of another data set?); move it away or "
+                        + _REGENERATE.format(root=root)
+                    )  # fmt: skip
+        elif entry.get("shards") not in (None, len(files)):
+            raise IncompleteDatasetError(
+                split_dir, "all", "-", f"{len(files)} shard files, the manifest says "
+                f"{entry.get('shards')}; " + _REGENERATE.format(root=root)
+            )  # fmt: skip
+
+    def _check_agreement(self, whole: bool) -> None:
+        """Every shard agrees with the manifest (or, without one, with the first shard)."""
+        if not self.readers:
+            return
+        man = self.manifest
+        if man is not None:
+            meta = {k: man.get(k, "<absent>") for k in ("seed", "world", "bev_channels")}
+            want = _facts({**meta, "split": self.split}, man.get("schema_version"))
+            against = "the manifest"
+        else:
+            first = self.readers[0]
+            want = _facts(first.meta, first.header.get("schema_version"))
+            against = f"the first shard {first.path}"
+        entry = self._split_entry()
+        listed = entry.get("files") if isinstance(entry.get("files"), dict) else {}
+        seen: dict[int, str] = {}
+        total = 0
+        for reader in self.readers:
+            got = _facts(reader.meta, reader.header.get("schema_version"))
+            key = _first_difference(got, want)
+            if key is not None:
+                raise MismatchedShardError(
+                    reader.path, "all", f"meta.{key}", f"{got.get(key, '<absent>')!r}, but "
+                    f"{against} says {want.get(key, '<absent>')!r}: a shard of another data "
+                    "set? Move it away or regenerate the data set"
+                )  # fmt: skip
+            name = os.path.basename(reader.path)
+            if whole and name in listed and listed[name] != len(reader):
+                raise IncompleteDatasetError(
+                    reader.path, "all", "num_records", f"{len(reader)} scenes, the manifest "
+                    f"says {listed[name]}; regenerate the data set"
+                )  # fmt: skip
+            for scene in reader.scene_ids:
+                other = seen.setdefault(int(scene), reader.path)
+                if other != reader.path:
+                    raise MismatchedShardError(
+                        reader.path, int(scene), "scene_id", f"repeats a scene of {other}: "
+                        "a copied shard or one of another data set? Move it away"
+                    )  # fmt: skip
+            if len(set(reader.scene_ids)) != len(reader.scene_ids):
+                raise MismatchedShardError(reader.path, "all", "scene_ids", "repeated ids "
+                                           "within the shard")  # fmt: skip
+            total += len(reader)
+        legacy = whole and man is not None and not listed and not self.skipped
+        if legacy and entry.get("scenes") not in (None, total):
+            raise IncompleteDatasetError(
+                os.path.dirname(self.readers[0].path), "all", "-", f"{total} scenes, the "
+                f"manifest says {entry.get('scenes')}; regenerate the data set"
+            )  # fmt: skip
+
+    def _meta(self) -> dict:
+        if self.manifest is not None:
+            man = self.manifest
+            return {"world": man.get("world", {}), "seed": man.get("seed"), "split": self.split,
+                    "bev_channels": man.get("bev_channels")}  # fmt: skip
+        return dict(self.readers[0].meta) if self.readers else {}
+
+    def _sizes(self) -> tuple[int | None, int | None, int | None]:
+        """(BEV pixels per side, BEV channels, VLM width) every record must have."""
+        world = self.meta.get("world") if isinstance(self.meta.get("world"), dict) else {}
+        size = (world.get("bev") or {}).get("size")
+        channels = self.meta.get("bev_channels")
+        channels = len(channels) if isinstance(channels, list) else None
+        dim = world.get("vlm_dim")
+        if (size is None or channels is None or dim is None) and self.readers:
+            # Shards without meta (hand-written): the first readable record sets the sizes.
+            for reader in self.readers:
+                if len(reader) and not reader.truncated:
+                    try:
+                        rec = reader.read(0, validate=False)
+                    except DataError:
+                        continue
+                    ch, nb = rec["bev"].shape
+                    channels = channels if channels is not None else ch
+                    dim = dim if dim is not None else rec["vlm_hidden"].shape[1]
+                    if size is None:
+                        size = math.isqrt(8 * nb)
+                        if math.ceil(size * size / 8) != nb:
+                            why = f"{nb} packed bytes are no square raster (no world.bev.size)"
+                            raise FieldShapeError(reader.path, reader.scene_ids[0], "bev", why)
+                    break
+        return size, channels, dim
+
+    def _check_record(self, rec: dict, path: str, scene) -> dict:
+        """The record's BEV and VLM sizes are the data set's (shapes the schema leaves free)."""
+        if self.bev_size is not None and self.bev_channels is not None:
+            want = (self.bev_channels, math.ceil(self.bev_size**2 / 8))
+            if tuple(rec["bev"].shape) != want:
+                raise FieldShapeError(
+                    path, scene, "bev", f"packed shape {tuple(rec['bev'].shape)}, wanted {want}: "
+                    f"{self.bev_channels} channels of a {self.bev_size} x {self.bev_size} "
+                    "raster, as the data set's meta says"
+                )  # fmt: skip
+        if self.vlm_dim is not None and rec["vlm_hidden"].shape[-1] != self.vlm_dim:
+            raise FieldShapeError(
+                path, scene, "vlm_hidden", f"width {rec['vlm_hidden'].shape[-1]}, the data "
+                f"set's VLM width (world.vlm_dim) is {self.vlm_dim}"
+            )  # fmt: skip
+        return rec
 
     def __len__(self) -> int:
         return int(self.index.shape[0])
 
     def __getitem__(self, i: int) -> dict:
         r, k = self.index[int(i)]
-        return self.readers[r].read(int(k))
+        reader = self.readers[r]
+        rec = reader.read(int(k), validate=self.check)
+        if self.check:
+            self._check_record(rec, reader.path, reader.scene_ids[int(k)])
+        return rec
 
     def __repr__(self) -> str:
         return f"SceneSource({len(self.readers)} shards, {len(self)} scenes)"
@@ -97,6 +365,15 @@ class PadConfig:
     agents: int = 16
     vlm_length: int = 64
 
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool)):
+                raise ValueError(f"PadConfig.{f.name}: {value!r}, wanted an integer >= 1")
+            if value < (2 if f.name == "centerline" else 1):
+                raise ValueError(f"PadConfig.{f.name}: {value}, wanted >= "
+                                 f"{2 if f.name == 'centerline' else 1}")  # fmt: skip
+
 
 def _fit(name: str, n: int, cap: int, scene) -> None:
     if n > cap:
@@ -104,9 +381,21 @@ def _fit(name: str, n: int, cap: int, scene) -> None:
                               f"{cap}; raise PadConfig")  # fmt: skip
 
 
-def pad_scene(rec: dict, pad: PadConfig, bev_size: int) -> dict:
-    """One stored scene -> fixed-shape arrays with masks (the keys of `batch_spec`)."""
+def pad_scene(rec: dict, pad: PadConfig, bev_size: int, vlm_dim: int | None = None) -> dict:
+    """One stored scene -> fixed-shape arrays with masks (the keys of `batch_spec`).
+
+    bev_size: pixels per side of the stored raster; the packed BEV must hold exactly that
+    many bits per channel (rounded up to bytes). vlm_dim: the VLM width, if it must match.
+    """
     scene = int(rec["scene_id"])
+    nb = rec["bev"].shape[-1]
+    if nb != math.ceil(bev_size * bev_size / 8):
+        raise FieldShapeError("<scene>", scene, "bev", f"{nb} packed bytes per channel, a "
+                              f"{bev_size} x {bev_size} raster has "
+                              f"{math.ceil(bev_size * bev_size / 8)}")  # fmt: skip
+    if vlm_dim is not None and rec["vlm_hidden"].shape[-1] != vlm_dim:
+        raise FieldShapeError("<scene>", scene, "vlm_hidden", f"width "
+                              f"{rec['vlm_hidden'].shape[-1]}, wanted {vlm_dim}")  # fmt: skip
     n_poly = len(rec["polygon_num_vertices"])
     _fit("polygon_num_vertices", n_poly, pad.polygons, scene)
     counts = rec["polygon_num_vertices"]
@@ -225,11 +514,15 @@ def batch_spec(batch_size: int, pad: PadConfig, bev_channels: int, bev_size: int
 
 
 class _Pad(grain.transforms.Map):
-    def __init__(self, pad: PadConfig, bev_size: int):
-        self.pad, self.bev_size = pad, bev_size
+    def __init__(self, pad: PadConfig, bev_size: int, vlm_dim: int | None):
+        self.pad, self.bev_size, self.vlm_dim = pad, bev_size, vlm_dim
 
     def map(self, element):
-        return pad_scene(element, self.pad, self.bev_size)
+        return pad_scene(element, self.pad, self.bev_size, self.vlm_dim)
+
+
+def _positive_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1
 
 
 def make_dataset(
@@ -242,7 +535,8 @@ def make_dataset(
     shard_index: int = 0,
     shard_count: int = 1,
     drop_remainder: bool = True,
-    on_error: str = "raise",
+    on_bad_scene: BadScene = "raise",
+    check: bool = True,
 ) -> grain.MapDataset:
     """grain pipeline: source -> seeded shuffle (reshuffled every epoch) -> repeat ->
     per-process slice -> pad -> batch.
@@ -252,12 +546,31 @@ def make_dataset(
     multi-host), with batch_size the per-process batch. Why slice after the shuffle: then
     global batch i (the processes' batches i together) holds the same scenes as batch i of a
     1-process run with batch_size x count, whatever the process count. num_epochs None repeats
-    forever.
+    forever. on_bad_scene / check: see `SceneSource`; the source is `dataset.scene_source`.
+    Raises ValueError when a finite number of epochs gives no full batch (drop_remainder).
     """
+    if not _positive_int(batch_size):
+        raise ValueError(f"make_dataset: batch_size {batch_size!r}, wanted an integer >= 1")
+    if num_epochs is not None and not _positive_int(num_epochs):
+        raise ValueError(f"make_dataset: num_epochs {num_epochs!r}, wanted None or >= 1")
+    if not _positive_int(shard_count):
+        raise ValueError(f"make_dataset: shard_count {shard_count!r}, wanted >= 1")
     if not 0 <= shard_index < shard_count:
         raise ValueError(f"make_dataset: shard_index {shard_index} not in [0, {shard_count})")
-    source = SceneSource(path, on_error=on_error)
-    bev_size = int(source.meta.get("world", {}).get("bev", {}).get("size", 64))
+    if not isinstance(pad, PadConfig):
+        raise TypeError(f"make_dataset: pad must be a PadConfig, got {type(pad).__name__}")
+    source = SceneSource(path, on_bad_scene=on_bad_scene, check=check)
+    if len(source) == 0:
+        raise IncompleteDatasetError(str(path), "-", "-", "no scenes to read"
+                                     + (" (all skipped)" if source.skipped else ""))  # fmt: skip
+    if num_epochs is not None and drop_remainder:
+        per_process = len(source) * num_epochs // shard_count
+        if per_process < batch_size:
+            raise ValueError(
+                f"make_dataset: {path} has {len(source)} scenes; {num_epochs} epoch(s) over "
+                f"{shard_count} process(es) give {per_process} per process, less than one "
+                f"batch of {batch_size} (drop_remainder): lower the batch size or add scenes"
+            )
     ds = grain.MapDataset.source(source)
     if shuffle:
         ds = ds.shuffle(seed=seed)
@@ -265,26 +578,127 @@ def make_dataset(
         ds = ds.repeat(num_epochs)
     if shard_count > 1:
         ds = ds[shard_index::shard_count]
-    ds = ds.map(_Pad(pad, bev_size))
-    return ds.batch(batch_size, drop_remainder=drop_remainder)
+    ds = ds.map(_Pad(pad, source.bev_size or 64, source.vlm_dim))
+    ds = ds.batch(batch_size, drop_remainder=drop_remainder)
+    ds.scene_source = source
+    return ds
 
 
 def make_iterator(
-    path: str | list[str], batch_size: int, num_threads: int = 0, **kw
+    path: str | list[str],
+    batch_size: int,
+    num_threads: int = 0,
+    on_bad_scene: BadScene = "raise",
+    check: bool = True,
+    **kw,
 ) -> grain.DatasetIterator:
     """Iterator over batches of `make_dataset`; it has get_state() / set_state(state).
 
     num_threads > 0 reads and pads scenes in that many background threads (grain
     ReadOptions) with a prefetch buffer of 2 batches; the state stays checkpointable.
+    on_bad_scene "skip" leaves out scenes that fail decoding or validation; the iterator's
+    `skipped_scenes` (messages naming file and scene) and `num_skipped_scenes` report them.
+    check: validate every scene read (schema, finiteness, BEV size, VLM width).
     """
-    ds = make_dataset(path, batch_size, **kw)
+    if not isinstance(num_threads, (int, np.integer)) or num_threads < 0:
+        raise ValueError(f"make_iterator: num_threads {num_threads!r}, wanted an integer >= 0")
+    ds = make_dataset(path, batch_size, on_bad_scene=on_bad_scene, check=check, **kw)
+    source = ds.scene_source
     if num_threads > 0:
         opts = grain.ReadOptions(num_threads=num_threads, prefetch_buffer_size=2)
-        return iter(ds.to_iter_dataset(opts))
-    return iter(ds)
+        it = iter(ds.to_iter_dataset(opts))
+    else:
+        it = iter(ds)
+    it.scene_source = source
+    it.skipped_scenes = list(source.skipped)
+    it.num_skipped_scenes = source.num_skipped
+    return it
 
 
-def to_pdm_scene(batch: dict) -> PDMScene:
-    """The PDM score's `PDMScene` from a batch (or one padded scene)."""
+def _concrete(value) -> bool:
+    """Values readable on this host: not a tracer, not an array spread over processes."""
+    if isinstance(value, jax.core.Tracer):
+        return False
+    return not isinstance(value, jax.Array) or value.is_fully_addressable
+
+
+@functools.cache
+def _pdm_hints() -> dict:
+    """(dtype names, dims) of every PDMScene field, from its jaxtyping annotations."""
+    hints = typing.get_type_hints(PDMScene)
+    out = {}
+    for f in dataclasses.fields(PDMScene):
+        hint = hints.get(f.name)
+        dtypes, dims = getattr(hint, "dtypes", None), getattr(hint, "dim_str", None)
+        if dtypes is not None and dims is not None:
+            out[f.name] = (tuple(dtypes), dims.split())
+    return out
+
+
+def _check_pdm_inputs(values: dict) -> None:
+    """Dtype, rank, named sizes and leading batch dims of the PDMScene fields agree; floats
+    are finite (only for concrete arrays: under jit the values are not known)."""
+    bound: dict[str, tuple[int, str]] = {}
+    batch: tuple[int, ...] | None = None
+    for name, (dtypes, dims) in _pdm_hints().items():
+        value = values[name]
+        dtype = np.dtype(value.dtype if hasattr(value, "dtype") else np.asarray(value).dtype)
+        if dtype.name not in dtypes:
+            raise ValueError(f"to_pdm_scene: field {name!r} has dtype {dtype.name}, wanted "
+                             f"one of {', '.join(dtypes)}")  # fmt: skip
+        shape = tuple(np.shape(value))
+        named = [d for d in dims if d != "..." and not d.startswith("*")]
+        variadic = len(named) != len(dims)
+        if len(shape) < len(named) or (not variadic and len(shape) != len(named)):
+            raise ValueError(f"to_pdm_scene: field {name!r} has shape {shape}, wanted "
+                             f"({' '.join(dims)})")  # fmt: skip
+        tail = shape[len(shape) - len(named) :]
+        for dim, size in zip(named, tail):
+            dim = dim.lstrip("#")
+            if dim.isdigit() and int(dim) != size:
+                raise ValueError(f"to_pdm_scene: field {name!r} has shape {shape}, wanted "
+                                 f"({' '.join(dims)}): dimension {dim} is {size}")  # fmt: skip
+            if not dim.isdigit() and dim != "_":
+                size0, first = bound.setdefault(dim, (size, name))
+                if size0 != size:
+                    raise ValueError(f"to_pdm_scene: field {name!r} has {dim} = {size}, field "
+                                     f"{first!r} has {dim} = {size0}")  # fmt: skip
+        if variadic:
+            lead = shape[: len(shape) - len(named)]
+            try:
+                batch = lead if batch is None else tuple(np.broadcast_shapes(batch, lead))
+            except ValueError:
+                raise ValueError(f"to_pdm_scene: field {name!r} has batch dims {lead}, the "
+                                 f"fields before it {batch}") from None  # fmt: skip
+        if dtype.kind == "f" or dtype.name == "bfloat16":
+            if not _concrete(value):
+                continue
+            arr = np.asarray(value, np.float32)
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                first_bad = tuple(int(i) for i in np.argwhere(bad)[0])
+                raise NonFiniteError("<batch>", "-", name, f"{int(bad.sum())} non-finite "
+                                     f"values, first at index {first_bad}")  # fmt: skip
+
+
+def to_pdm_scene(batch: dict, check: bool = True) -> PDMScene:
+    """The PDM score's `PDMScene` from a batch (or one padded scene).
+
+    check (default on): every field is present, with the annotated dtype and shape, sizes
+    and batch dims agreeing across fields, floats finite and masks prefixes (values only
+    outside jit); errors name the field. check=False skips all but the presence check.
+    """
     names = [f.name for f in dataclasses.fields(PDMScene)]
-    return PDMScene(**{n: batch[n] for n in names})
+    missing = [n for n in names if n not in batch]
+    if missing:
+        raise ValueError(f"to_pdm_scene: the batch lacks {', '.join(missing)} (PDMScene "
+                         "fields; build batches with cfjax.data.pad_scene or "
+                         "make_iterator)")  # fmt: skip
+    values = {n: batch[n] for n in names}
+    if not check:
+        return PDMScene(**values)
+    _check_pdm_inputs(values)
+    scene = PDMScene(**values)
+    if all(_concrete(v) for v in values.values()):
+        scene.validate()
+    return scene

@@ -110,6 +110,16 @@ class FieldShapeError(DataError):
     """A field's dtype or shape does not match the schema."""
 
 
+class IncompleteDatasetError(DataError):
+    """No manifest (an interrupted generator, a half-copied folder), or shards the manifest
+    lists are missing or unlisted ones present."""
+
+
+class MismatchedShardError(DataError):
+    """A shard's meta (schema version, seed, split, world config, BEV channels) disagrees with
+    the manifest or the other shards, or its scene ids repeat another shard's."""
+
+
 def validate_record(record: dict, file: str = "<memory>", scene: str | int = "?") -> dict:
     """Check one record against `FIELDS`; returns it. Raises the `DataError` subclasses."""
     sizes: dict[str, int] = {}

@@ -65,6 +65,25 @@ class WorldConfig:
                 f"WorldConfig.reference_selector: {self.reference_selector!r}, wanted "
                 "'simple' or 'pdm'"
             )
+        bev = self.bev
+        if not (isinstance(bev.size, int) and bev.size >= 1):
+            raise ValueError(f"WorldConfig.bev.size: {bev.size!r}, wanted pixels per side >= 1")
+        if not (np.isfinite(bev.resolution) and bev.resolution > 0):
+            raise ValueError(
+                f"WorldConfig.bev.resolution: {bev.resolution!r}, wanted metres per pixel > 0"
+            )
+        if not np.isfinite(bev.behind):
+            raise ValueError(f"WorldConfig.bev.behind: {bev.behind!r}, wanted finite metres")
+        for name in ("vlm_dim", "vlm_heads", "vlm_layers", "max_attempts"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"WorldConfig.{name}: {value!r}, wanted an integer >= 1")
+        if self.vlm_dim % self.vlm_heads or self.vlm_dim % 2:
+            raise ValueError(
+                f"WorldConfig.vlm_dim: {self.vlm_dim} is not an even multiple of vlm_heads "
+                f"{self.vlm_heads} (the text encoder splits the width over its heads and "
+                "pairs sine / cosine positions)"
+            )
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
