@@ -42,6 +42,8 @@ from flax import struct
 from jax import lax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from cfjax.validation import check_arrays
+
 NUM_TRAIN_TIMESTEPS = 1000
 MAX_SAMPLING_STEPS = 16  # the largest N the paper evaluates
 
@@ -252,6 +254,8 @@ def ddim_sample(
       x_0, the final sample (x0_hat of the last step), shape of x_T; and the trace if asked.
     """
     T = schedule.num_train_timesteps
+    # x_T's dtype / shape at trace time, its values when concrete (a NaN start never recovers).
+    check_arrays("ddim_sample", {"x_T": (x_T, Float[Array, "..."])})
     x_T = _at_least_f32(x_T)
 
     def one_step(x, i, n, ratio):

@@ -1,81 +1,147 @@
-"""Shape and value checks for datatypes at the API boundary (outside jit).
+"""Input checks at the API boundary, from the jaxtyping annotations the code already carries.
 
-A spec is a string of dimension names, e.g. "... T 3": integers must match exactly, names
-must agree across all fields checked by one `ShapeChecker`, and "..." matches any number of
-leading dims (which must also agree across fields, up to broadcasting of size-1 dims).
-Errors name the owner, the field, the shape received and the shape wanted.
+`check_arrays(owner, {field: (value, annotation)})` checks dtype and shape of every value
+against its jaxtyping annotation (e.g. `Float[Array, "... T 3"]`) with dimension names shared
+across the fields of one call; a leading "..." must agree across fields up to broadcasting
+(it is checked as jaxtyping's "*#batch"). NumPy arrays are accepted wherever the annotation
+says `Array`. Finiteness is checked only for concrete values: under `jax.jit` the inputs are
+tracers, the shape / dtype part runs once at trace time and the value part costs nothing.
+Errors name the owner, the field, the dtype and shape received and the annotation wanted.
+
+`check_dataclass(obj)` does the same for every annotated array field of a dataclass.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import typing
+from collections.abc import Iterable, Mapping
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jaxtyping import jaxtyped
 
 
-class ShapeChecker:
-    """Checks several arrays against shape specs with shared named dimensions."""
+def is_concrete(value: Any) -> bool:
+    """False for a tracer (inside jit / vmap / grad), whose values are unknown."""
+    return not isinstance(value, jax.core.Tracer)
 
-    def __init__(self, owner: str):
-        self.owner = owner
-        self.dims: dict[str, int] = {}
-        self.batch: tuple[int, ...] | None = None
 
-    def _fail(self, field: str, shape: tuple[int, ...], spec: str, why: str) -> None:
-        bound = ", ".join(f"{k}={v}" for k, v in self.dims.items())
+@functools.cache
+def _spec(annotation, array_type):
+    """The annotation with a shared, broadcastable batch, for a jax or a NumPy array."""
+    dims = annotation.dim_str.split()
+    if dims and dims[0] == "...":
+        dims[0] = "*#batch"
+    return annotation.dtype[array_type, " ".join(dims)]
+
+
+def _bindings() -> str:
+    try:  # jaxtyping keeps the names bound so far in a per-call memo (private API)
+        from jaxtyping._storage import get_shape_memo
+
+        single, variadic, *_ = get_shape_memo()
+        named = {**single, **{k: v[1] for k, v in variadic.items()}}
+        return ", ".join(f"{k}={v}" for k, v in named.items())
+    except Exception:
+        return ""
+
+
+def _fail_shape(owner: str, field: str, value, annotation, bound: str) -> None:
+    dtype = getattr(value, "dtype", None)
+    dtype = np.asarray(value).dtype if dtype is None else dtype
+    kinds = annotation.dtypes
+    why = (
+        f"dtype {dtype} is not one of {annotation.dtype.__name__} ({', '.join(kinds[-4:])}, ..)"
+        if str(dtype) not in kinds
+        else "the shape does not fit"
+    )
+    raise ValueError(
+        f"{owner}.{field}: got {dtype} shape {tuple(np.shape(value))}, wanted "
+        f"{annotation.dtype.__name__}[{annotation.dim_str}]"
+        + (f" with {bound}" if bound else "")
+        + f": {why}"
+    )
+
+
+def check_finite(owner: str, field: str, value, where=None) -> None:
+    """Raise if a concrete float `value` holds NaN / inf (only where `where` is True)."""
+    if value is None or not is_concrete(value):
+        return
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "fc" and arr.dtype != jnp.bfloat16:
+        return
+    bad = ~np.isfinite(arr.astype(np.float32) if arr.dtype.itemsize < 4 else arr)
+    if where is not None:
+        w = np.asarray(where)
+        bad = bad & np.broadcast_to(w.reshape(w.shape + (1,) * (bad.ndim - w.ndim)), bad.shape)
+    if np.any(bad):
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
         raise ValueError(
-            f"{self.owner}.{field}: got shape {shape}, wanted ({spec})"
-            + (f" with {bound}" if bound else "")
-            + (f" and batch dims {self.batch}" if self.batch is not None else "")
-            + f": {why}"
+            f"{owner}.{field}: {int(bad.sum())} non-finite values (NaN / inf), first at index "
+            f"{first}; fix the input, or pass check=False to skip the checks"
         )
 
-    def check(self, field: str, value: Any, spec: str, finite: bool = True) -> None:
-        if value is None:
-            raise ValueError(f"{self.owner}.{field}: missing (got None), wanted ({spec})")
-        shape = tuple(np.shape(value))
-        tokens = spec.split()
-        has_batch = bool(tokens) and tokens[0] == "..."
-        named = tokens[1:] if has_batch else tokens
-        if len(shape) < len(named) or (not has_batch and len(shape) != len(named)):
-            self._fail(field, shape, spec, f"rank {len(shape)} does not fit")
-        tail = shape[len(shape) - len(named) :] if named else ()
-        for token, size in zip(named, tail):
-            if token.isdigit():
-                if int(token) != size:
-                    self._fail(field, shape, spec, f"dimension '{token}' is {size}")
-            elif token in self.dims and self.dims[token] != size:
-                self._fail(field, shape, spec, f"dimension '{token}' is {size}")
-            else:
-                self.dims[token] = size
-        if has_batch:
-            batch = shape[: len(shape) - len(named)]
-            if self.batch is None:
-                self.batch = batch
-            else:
-                try:
-                    self.batch = tuple(np.broadcast_shapes(self.batch, batch))
-                except ValueError:
-                    self._fail(field, shape, spec, "batch dims do not broadcast")
-        if finite:
-            arr = np.asarray(value)
-            if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
-                bad = np.argwhere(~np.isfinite(arr))
+
+def check_arrays(
+    owner: str,
+    fields: Mapping[str, tuple[Any, Any]],
+    finite: bool | Iterable[str] = True,
+) -> None:
+    """Check `{field: (value, jaxtyping annotation)}` together (shared dimension names).
+
+    finite: True checks every float field, False none, or the names of the fields to check.
+    A value None is an error (a missing field).
+    """
+
+    @jaxtyped(typechecker=None)
+    def run():  # returns the first misfit, raised outside so jaxtyping adds no note
+        for field, (value, annotation) in fields.items():
+            if value is None:
                 raise ValueError(
-                    f"{self.owner}.{field}: {len(bad)} non-finite values, first at index "
-                    f"{tuple(int(i) for i in bad[0])}"
+                    f"{owner}.{field}: missing (got None), wanted "
+                    f"{annotation.dtype.__name__}[{annotation.dim_str}]"
                 )
+            if not isinstance(value, jax.Array | np.ndarray):
+                value = np.asarray(value)
+            array_type = jax.Array if isinstance(value, jax.Array) else np.ndarray
+            if not isinstance(value, _spec(annotation, array_type)):
+                return field, value, annotation, _bindings()
+        return None
+
+    misfit = run()
+    if misfit is not None:
+        _fail_shape(owner, *misfit)
+    names = fields if finite is True else () if finite is False else finite
+    for field in names:
+        check_finite(owner, field, fields[field][0])
 
 
-def check_fields(obj: Any, specs: dict[str, str], finite: bool = True) -> ShapeChecker:
-    """Check dataclass fields `specs` (field -> spec) of `obj`; returns the bound dims."""
-    checker = ShapeChecker(type(obj).__name__)
-    for name, spec in specs.items():
-        checker.check(name, getattr(obj, name), spec, finite=finite)
-    return checker
+def annotated_fields(cls: type) -> dict[str, Any]:
+    """The jaxtyping array annotation of every dataclass field that has one."""
+    hints = typing.get_type_hints(cls)
+    return {
+        f.name: hints[f.name]
+        for f in dataclasses.fields(cls)
+        if hasattr(hints.get(f.name), "dim_str")
+    }
 
 
-def field_specs(cls: type) -> dict[str, str]:
-    """The `shape` metadata of every dataclass field that has one."""
-    return {f.name: f.metadata["shape"] for f in dataclasses.fields(cls) if "shape" in f.metadata}
+def check_dataclass(obj: Any, finite: bool | Iterable[str] = True) -> None:
+    """`check_arrays` over the annotated array fields of a dataclass instance."""
+    specs = annotated_fields(type(obj))
+    owner = type(obj).__name__
+    check_arrays(owner, {n: (getattr(obj, n), a) for n, a in specs.items()}, finite)
+
+
+def check_scalar(owner: str, name: str, value, *, positive: bool = False) -> None:
+    """A concrete Python / NumPy scalar must be finite (and > 0 with `positive`)."""
+    if not is_concrete(value) or np.ndim(value) != 0:
+        return
+    v = float(value)
+    if not np.isfinite(v) or (positive and v <= 0):
+        want = "a finite number > 0" if positive else "a finite number"
+        raise ValueError(f"{owner}: {name} must be {want}, got {value!r}")

@@ -101,7 +101,7 @@ def test_dtype_is_validated_and_propagated():
         tiny_config("float16")
     with pytest.raises(ValueError, match="FlowConfig.dtype"):
         FlowConfig(dtype="bf16")
-    with pytest.raises(ValueError, match="ModelConfig.compute_dtype.*'half'"):
+    with pytest.raises(ValueError, match="--model.compute-dtype.*'half'"):
         tcfg.ModelConfig(compute_dtype="half")
     assert tcfg.COMPUTE_DTYPES == layers.COMPUTE_DTYPES
     cfg = dataclasses.replace(tiny_config(), dtype="bfloat16")
@@ -167,7 +167,8 @@ def test_params_float32_activations_bfloat16(models):
         assert getattr(plan, name).dtype == f32, name
     # The float32 model has no bfloat16 anywhere.
     out32 = jax.eval_shape(pieces, nnx.merge(g32, state), batch)
-    assert {a.dtype for a in jax.tree.leaves(out32)} <= {jnp.dtype(f32), jnp.dtype(jnp.int32)}
+    allowed = {jnp.dtype(f32), jnp.dtype(jnp.int32), jnp.dtype(bool)}  # bool: PlanOutput.valid
+    assert {a.dtype for a in jax.tree.leaves(out32)} <= allowed
 
 
 # ----------------------------------------------------------------------------- outputs

@@ -78,7 +78,7 @@ def _point_mass_eps(y0):
 
     def eps_fn(x, t):
         abar = SCHEDULE.alphas_cumprod[t]
-        return (x - jnp.sqrt(abar) * y0) / jnp.sqrt(1.0 - abar)
+        return (x - jnp.sqrt(abar) * jnp.broadcast_to(y0, x.shape)) / jnp.sqrt(1.0 - abar)
 
     return eps_fn
 
@@ -118,7 +118,7 @@ def test_flow_matching_with_exact_velocity_reaches_the_data(num_steps):
     y0 = jnp.linspace(-3.0, 3.0, 24).reshape(8, 3)
 
     def velocity(x, t):  # x_t = (1 - t) noise + t y0  =>  v = (y0 - x) / (1 - t)
-        return (y0 - x) / (1.0 - t / 1000.0)
+        return (jnp.broadcast_to(y0, x.shape) - x) / (1.0 - t / 1000.0)
 
     @jax.jit
     def run(key):

@@ -21,7 +21,7 @@ def test_zero_controls_straight_line_constant_speed():
     poses, speeds = K.rollout_unicycle(speed0, jnp.zeros((3, 8, 2)), dt=0.5)
     v = jnp.maximum(speed0, K.MIN_SPEED0)
     t = 0.5 * jnp.arange(1, 9)
-    np.testing.assert_allclose(poses[..., 0], v[:, None] * t, rtol=1e-6)
+    np.testing.assert_allclose(poses[..., 0], v[:, None] * t[None, :], rtol=1e-6)
     np.testing.assert_allclose(poses[..., 1:], 0.0, atol=1e-7)
     np.testing.assert_allclose(speeds, jnp.broadcast_to(v[:, None], (3, 8)), rtol=1e-7)
 
@@ -35,7 +35,7 @@ def test_constant_yaw_rate_is_a_circle(v, w):
     controls = jnp.tile(jnp.array([0.0, w]), (n, 1))
     poses, _ = K.rollout_unicycle(jnp.float64(v), controls, dt=dt)
     r = v / w
-    center = jnp.array([0.0, r])
+    center = jnp.array([[0.0, r]])
     dist = jnp.linalg.norm(poses[:, :2] - center, axis=-1)
     np.testing.assert_allclose(dist, abs(r), atol=1e-3)
     # Heading after t seconds is w t, wrapped.
@@ -188,8 +188,8 @@ def test_wrap_conventions():
 @pytest.mark.usefixtures("x64")
 def test_se2_round_trip_and_composition():
     key = jax.random.key(8)
-    poses = jax.random.normal(key, (10, 8, 3)) * jnp.array([20.0, 20.0, 2.0])
-    origin = jax.random.normal(jax.random.key(9), (10, 1, 3)) * jnp.array([1e5, 1e5, 3.0])
+    poses = jax.random.normal(key, (10, 8, 3)) * jnp.array([[[20.0, 20.0, 2.0]]])
+    origin = jax.random.normal(jax.random.key(9), (10, 1, 3)) * jnp.array([[[1e5, 1e5, 3.0]]])
     back = K.global_to_local(K.local_to_global(poses, origin), origin)
     np.testing.assert_allclose(back[..., :2], poses[..., :2], atol=1e-8)
     np.testing.assert_allclose(back[..., 2], K.wrap_angle(poses[..., 2]), atol=1e-10)
@@ -254,7 +254,9 @@ def test_ego_status_round_trip_and_validate():
             acceleration=np.zeros((2, 2)),
             command=np.zeros((2, 3)),
         ).validate()
-    with pytest.raises(ValueError, match=r"EgoStatus.velocity.*batch dims"):
+    with pytest.raises(
+        ValueError, match=r"EgoStatus.velocity: got float64 shape \(3, 2\).*batch=\(2,\)"
+    ):
         K.EgoStatus(
             pose=np.zeros((2, 3)),
             velocity=np.zeros((3, 2)),

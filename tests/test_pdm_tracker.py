@@ -97,7 +97,7 @@ def test_batched_float32_straight_line_and_standstill():
     """(scene, candidate) rows are independent; constant speed is tracked; stopped stays put."""
     v = jnp.array([10.0, 0.0, 5.0])
     init = jnp.zeros((3, 1, 11)).at[..., 3].set(v[:, None])
-    t = 0.5 * jnp.arange(1, 9)
+    t = 0.5 * jnp.arange(1, 9)[None, None, :]
     speed = jnp.stack([v, v, v + 2.0, v - 2.0], -1)[..., None]  # (3, 4, 1)
     rel = jnp.stack([speed * t, 0.02 * speed * t**2, 0.01 * speed * t], -1)
     rel = rel.at[:, 0, :, 1:].set(0.0)  # candidate 0: straight at the current speed
@@ -147,3 +147,50 @@ def test_structured_fit_equals_the_dense_normal_equations(cases):
     v32, k32 = T.fit_profiles(jnp.asarray(props, jnp.float32))
     assert bool(jnp.all(jnp.isfinite(v32)) & jnp.all(jnp.isfinite(k32)))
     np.testing.assert_allclose(k32[-1], 0.0, atol=1e-6)
+
+
+def _official_knot_headings(initial_state, relative_poses):
+    """nuPlan's `relative_to_absolute_poses` in float64 NumPy: the heading of
+    M(origin) @ M(relative) as atan2 of its rotation entries."""
+    h0 = initial_state[:, 2]
+    c0, s0 = np.cos(h0)[:, None], np.sin(h0)[:, None]
+    cr, sr = np.cos(relative_poses[..., 2]), np.sin(relative_poses[..., 2])
+    rot_10, rot_00 = s0 * cr + c0 * sr, c0 * cr - s0 * sr
+    return np.arctan2(rot_10, rot_00), (rot_10, rot_00)
+
+
+@pytest.mark.usefixtures("x64")
+def test_heading_turned_by_exactly_pi_unwraps_as_navsim():
+    # A reversing proposal whose poses are turned by exactly pi: the knot heading differs
+    # from the current one by ~pi, so one rounding step of it decides whether NAVSIM's unwrap
+    # turns through +pi or -pi. The knot must be the composed rotation's heading, as
+    # nuPlan computes it, not wrap(h0 + pi).
+    n = 400
+    h0 = np.linspace(-3.1, 3.1, n)
+    init = np.zeros((n, 11))
+    init[:, 2], init[:, 3] = h0, -1.0
+    rel = np.zeros((n, 8, 3))
+    rel[..., 0], rel[..., 2] = -0.5 * np.arange(1, 9), np.pi
+    knots, (rot_10, rot_00) = _official_knot_headings(init, rel)
+    unwrapped = np.unwrap(np.concatenate([h0[:, None], knots], 1), axis=-1)
+    t_knots, t_query = 0.5 * np.arange(9), 0.1 * np.arange(41)
+    want = np.stack([np.interp(t_query, t_knots, u) for u in unwrapped])
+    want = np.mod(want + np.pi, 2 * np.pi) - np.pi
+    got = np.asarray(T.interpolate_proposal(jnp.asarray(init), jnp.asarray(rel))[..., 2])
+    err = _angle_err(got, want).max(-1)
+    # The naive knot heading flips the unwrap in a good share of these cases (a test of
+    # the composition, not of a lucky grid).
+    naive = np.arctan2(np.sin(h0 + np.pi), np.cos(h0 + np.pi))
+    naive_turn = np.unwrap(np.stack([h0, naive], 1), axis=-1)[:, 1] - h0
+    assert np.sum(np.abs(naive_turn - (unwrapped[:, 1] - h0)) > 1.0) > 20
+    # XLA's atan2 and the C library's (NumPy's) differ by one rounding step on some inputs,
+    # which flips the turn there too: the official result depends on the machine's libm.
+    # Everywhere the two agree on the composed rotation, cfjax follows NAVSIM exactly.
+    same_libm = np.asarray(jnp.arctan2(rot_10[:, 0], rot_00[:, 0])) == np.arctan2(
+        rot_10[:, 0], rot_00[:, 0]
+    )
+    assert same_libm.sum() > 0.8 * n
+    assert err[same_libm].max() < 1e-12, np.nonzero(same_libm & (err > 1e-12))[0]
+    # The 8 knots themselves are exactly the composed rotation's atan2 (same libm).
+    poses = np.asarray(T.compose_poses(jnp.asarray(init[:, None, :3]), jnp.asarray(rel)))
+    np.testing.assert_array_equal(poses[same_libm, :, 2], knots[same_libm])

@@ -6,21 +6,15 @@ the shape it got and the shape it wanted, and flags non-finite values.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax.numpy as jnp
 from flax import struct
 from jaxtyping import Array, Float
 
-from cfjax.validation import check_fields, field_specs
+from cfjax.validation import check_dataclass
 
 NUM_POSES = 8  # 4 s at 0.5 s
 EGO_STATUS_DIM = 11
 COMMANDS = ("left", "straight", "right", "unknown")
-
-
-def _shaped(spec: str):
-    return dataclasses.field(metadata={"shape": spec})
 
 
 @struct.dataclass
@@ -30,7 +24,7 @@ class Trajectory:
     poses: (..., T, 3) (x [m], y [m], heading [rad] in (-pi, pi]); T = 8 at 0.5 s in NAVSIM.
     """
 
-    poses: Float[Array, "... T 3"] = _shaped("... T 3")
+    poses: Float[Array, "... T 3"]
 
     @property
     def xy(self) -> Float[Array, "... T 2"]:
@@ -41,8 +35,9 @@ class Trajectory:
         return self.poses[..., 2]
 
     def validate(self, num_poses: int | None = NUM_POSES) -> Trajectory:
-        checker = check_fields(self, field_specs(Trajectory))
-        if num_poses is not None and checker.dims["T"] != num_poses:
+        """Float dtype, shape (..., T, 3) with T = num_poses, finite (when concrete)."""
+        check_dataclass(self)
+        if num_poses is not None and self.poses.shape[-2] != num_poses:
             raise ValueError(
                 f"Trajectory.poses: got shape {tuple(self.poses.shape)}, wanted "
                 f"(..., {num_poses}, 3): {num_poses} poses at 0.5 s"
@@ -59,10 +54,10 @@ class EgoStatus:
     command: (..., 4) NAVSIM driving command one-hot (left, straight, right, unknown).
     """
 
-    pose: Float[Array, "... 3"] = _shaped("... 3")
-    velocity: Float[Array, "... 2"] = _shaped("... 2")
-    acceleration: Float[Array, "... 2"] = _shaped("... 2")
-    command: Float[Array, "... 4"] = _shaped("... 4")
+    pose: Float[Array, "... 3"]
+    velocity: Float[Array, "... 2"]
+    acceleration: Float[Array, "... 2"]
+    command: Float[Array, "... 4"]
 
     @property
     def speed(self) -> Float[Array, "..."]:
@@ -81,5 +76,6 @@ class EgoStatus:
         return cls(vec[..., 0:3], vec[..., 3:5], vec[..., 5:7], vec[..., 7:11])
 
     def validate(self) -> EgoStatus:
-        check_fields(self, field_specs(EgoStatus))
+        """Float dtypes, shapes with one batch (up to broadcasting), finite (when concrete)."""
+        check_dataclass(self)
         return self

@@ -81,11 +81,11 @@ def box_corners(
     c, s = jnp.cos(heading), jnp.sin(heading)
     cx = x + center_offset * c
     cy = y + center_offset * s
-    hl = jnp.asarray(length) / 2.0
-    hw = jnp.asarray(width) / 2.0
+    hl = jnp.broadcast_to(jnp.asarray(length) / 2.0, cx.shape)
+    hw = jnp.broadcast_to(jnp.asarray(width) / 2.0, cx.shape)
     # Local (forward, left) offsets of the four corners.
-    fwd = jnp.stack([hl, -hl, -hl, hl], -1) * jnp.ones_like(cx)[..., None]
-    left = jnp.stack([hw, hw, -hw, -hw], -1) * jnp.ones_like(cx)[..., None]
+    fwd = jnp.stack([hl, -hl, -hl, hl], -1).astype(cx.dtype)
+    left = jnp.stack([hw, hw, -hw, -hw], -1).astype(cx.dtype)
     px = cx[..., None] + c[..., None] * fwd - s[..., None] * left
     py = cy[..., None] + s[..., None] * fwd + c[..., None] * left
     return jnp.stack([px, py], -1)
@@ -130,7 +130,7 @@ def resample_trajectory(
     w = (u - lo).astype(poses.dtype)
     a = jnp.take(knot_vals, lo, axis=-2)
     b = jnp.take(knot_vals, lo + 1, axis=-2)
-    out = a + w[:, None] * (b - a)
+    out = a + w.reshape((1,) * (a.ndim - 2) + (n_out, 1)) * (b - a)
     return jnp.concatenate([out[..., :2], principal_value(out[..., 2:])], axis=-1)
 
 

@@ -24,9 +24,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Real
 
 from cfjax.kinematics.geometry import EGO_WHEELBASE, wrap_angle
+from cfjax.validation import check_arrays, check_scalar
 
 MIN_SPEED0 = 1e-4  # m/s, the release's floor on the initial speed
 
@@ -47,6 +48,20 @@ def unicycle_step(
     return jnp.stack([x_next, y_next, theta_next], -1), speed_next
 
 
+def _check_inputs(owner: str, speed0, series, series_name: str, annotation, dt) -> None:
+    """Shapes / dtypes always (trace time under jit), values when concrete; dt > 0.
+
+    speed0 must broadcast against the leading dims of the series; a last axis of the wrong
+    size (e.g. controls (..., T, 1), whose yaw rate would be read from the acceleration
+    column) is an error rather than a silent reinterpretation.
+    """
+    check_scalar(owner, "dt", dt, positive=True)
+    check_arrays(
+        owner,
+        {series_name: (series, annotation), "speed0": (speed0, Real[Array, "..."])},
+    )
+
+
 def _initial(speed0: Float[Array, "..."], batch_shape: tuple[int, ...], dtype):
     speed = jnp.broadcast_to(jnp.maximum(jnp.asarray(speed0, dtype), MIN_SPEED0), batch_shape)
     return jnp.zeros(batch_shape + (3,), dtype), speed
@@ -57,17 +72,22 @@ def rollout_unicycle(
     speed0: Float[Array, "..."],
     controls: Float[Array, "... T 2"],
     dt: float = 0.5,
+    check: bool = True,
 ) -> tuple[Float[Array, "... T 3"], Float[Array, "... T"]]:
     """Integrate controls (acceleration m/s^2, yaw rate rad/s) from pose (0, 0, 0).
 
     Args:
       speed0: initial speed [m/s], broadcast against the leading dims of `controls`
         (e.g. (B, 1) for K modes sharing one ego speed); floored at 1e-4.
-      controls: (..., T, 2).
-      dt: step length [s] (0.5 in the release).
+      controls: (..., T, 2), a float dtype.
+      dt: step length [s] (0.5 in the release), > 0.
+      check: check dtypes and shapes (at trace time under jit) and, for concrete inputs,
+        that they are finite and dt > 0; False skips the checks.
     Returns:
       poses (..., T, 3), the pose after each step, and speeds (..., T), the speed after it.
     """
+    if check:
+        _check_inputs("rollout_unicycle", speed0, controls, "controls", Float[Array, "... T 2"], dt)
     controls = jnp.asarray(controls)
     batch_shape = controls.shape[:-2]
     pose0, v0 = _initial(speed0, batch_shape, controls.dtype)
@@ -114,12 +134,16 @@ def inverse_unicycle(
     poses: Float[Array, "... T 3"],
     speed0: Float[Array, "..."],
     dt: float = 0.5,
+    check: bool = True,
 ) -> Float[Array, "... T 2"]:
     """Controls (a, omega) that make `rollout_unicycle(speed0, controls, dt)` return `poses`.
 
     Exact for reachable sequences (see `unicycle_residual`); otherwise the least-squares
-    speed along each new heading.
+    speed along each new heading. poses: (..., T, 3) float; dt > 0; `check` as in
+    `rollout_unicycle`.
     """
+    if check:
+        _check_inputs("inverse_unicycle", speed0, poses, "poses", Float[Array, "... T 3"], dt)
     return _inverse_scan(jnp.asarray(poses), speed0, dt)[0]
 
 
@@ -132,8 +156,10 @@ def unicycle_residual(
 
     Returns (speeds, lateral_error): the speed v' each step needs (negative means the step
     goes backwards, which the clamp forbids) and the displacement [m] across the new heading
-    that no control can produce (0 for a reachable step).
+    that no control can produce (0 for a reachable step). Inputs are checked as in
+    `inverse_unicycle`.
     """
+    _check_inputs("unicycle_residual", speed0, poses, "poses", Float[Array, "... T 3"], dt)
     _, v_next, across = _inverse_scan(jnp.asarray(poses), speed0, dt)
     return v_next, across
 
@@ -150,8 +176,12 @@ def rollout_bicycle_chain(
 
     Controls are (acceleration m/s^2, steering angle rad); the steering angle is clipped to
     +-max_steer and turned into a yaw rate at the step's mean speed,
-    omega = 0.5 (v + v') tan(delta) / L, then integrated exactly like `rollout_unicycle`.
+    omega = 0.5 (v + v') tan(delta) / L, then integrated exactly like `rollout_unicycle`
+    (inputs checked as there).
     """
+    _check_inputs(
+        "rollout_bicycle_chain", speed0, controls, "controls", Float[Array, "... T 2"], dt
+    )
     controls = jnp.asarray(controls)
     batch_shape = controls.shape[:-2]
     pose0, v0 = _initial(speed0, batch_shape, controls.dtype)

@@ -16,6 +16,7 @@ from cfjax.metrics.geometry import (
 from cfjax.metrics.pdm import (
     PDMConfig,
     PDMResult,
+    check_pdm_inputs,
     combine_scores,
     driving_direction_compliance,
     ego_areas,
@@ -30,6 +31,7 @@ from cfjax.metrics.pdm import (
 from cfjax.metrics.scene import MapLayer, ObjectType, PDMScene
 from cfjax.metrics.tracker import (
     TrackerParams,
+    compose_poses,
     fit_profiles,
     interpolate_proposal,
     lqr_command,
@@ -47,6 +49,7 @@ __all__ = [
     "segment_intersects_box",
     "PDMConfig",
     "PDMResult",
+    "check_pdm_inputs",
     "combine_scores",
     "driving_direction_compliance",
     "ego_areas",
@@ -61,6 +64,7 @@ __all__ = [
     "ObjectType",
     "PDMScene",
     "TrackerParams",
+    "compose_poses",
     "fit_profiles",
     "interpolate_proposal",
     "lqr_command",

@@ -53,8 +53,16 @@ def polygon_edges(
     }
 
 
+def _lift(x, ndim: int):
+    """x with leading size-1 axes up to `ndim` (numpy's broadcasting, made explicit)."""
+    return x.reshape((1,) * (ndim - x.ndim) + x.shape)
+
+
 def _crossings(px, py, e) -> tuple[Bool[Array, "..."], Bool[Array, "..."]]:
     """(the +x ray from p crosses edge e, p lies on e), broadcasting p against e."""
+    ndim = max(px.ndim, py.ndim, *(v.ndim for v in e.values()))
+    px, py = _lift(px, ndim), _lift(py, ndim)
+    e = {k: _lift(v, ndim) for k, v in e.items()}
     cross = e["dx"] * (py - e["ay"]) - e["dy"] * (px - e["ax"])
     y_lo = e["y_lo"]
     if "valid" in e:  # else padding edges already have y_lo = inf

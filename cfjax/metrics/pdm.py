@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 from jax import lax
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Bool, Float, Int, Real
 
 from cfjax.kinematics import (
     EGO_REAR_AXLE_TO_CENTER,
@@ -48,6 +48,7 @@ from cfjax.metrics.scene import (
     PDMScene,
 )
 from cfjax.metrics.tracker import TrackerParams, simulate_trajectory
+from cfjax.validation import annotated_fields, check_arrays
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,7 +110,8 @@ class PDMResult:
 
 
 def _isin(values, choices) -> Bool[Array, "..."]:
-    return jnp.any(values[..., None] == jnp.asarray([int(c) for c in choices]), axis=-1)
+    choices = jnp.asarray([int(c) for c in choices])
+    return jnp.any(values[..., None] == choices.reshape((1,) * values.ndim + (-1,)), axis=-1)
 
 
 def _relative_angle_deg(
@@ -327,7 +329,8 @@ def _first_true(
     edges together and is deterministic.
     """
     n = flags.shape[-1]
-    rank = flags.astype(jnp.float32) * 2.0 - jnp.arange(n, dtype=jnp.float32) / n
+    order = jnp.arange(n, dtype=jnp.float32).reshape((1,) * (flags.ndim - 1) + (n,)) / n
+    rank = flags.astype(jnp.float32) * 2.0 - order
     value, pick = lax.top_k(rank, k)
     return jnp.where(value > 0, pick, n), jnp.sum(flags, axis=-1)
 
@@ -400,7 +403,7 @@ def no_at_fault_collision(
     if agent_corners is None:
         agent_corners = _agent_corners(scene)
     agents = jnp.swapaxes(agent_corners[:, :n], 0, 1)  # (T, A, 4, 2)
-    present = jnp.swapaxes(scene.agent_present[:, :n], 0, 1) & scene.agent_valid  # (T, A)
+    present = jnp.swapaxes(scene.agent_present[:, :n], 0, 1) & scene.agent_valid[None]  # (T, A)
     overlap = boxes_intersect(corners[:, None], agents) & present
 
     hit, t_hit = _first_hits(overlap)
@@ -456,7 +459,7 @@ def time_to_collision(
     if agent_corners is None:
         agent_corners = _agent_corners(scene)
     agents = jnp.moveaxis(agent_corners[:, obs_idx], 0, 2)  # (T, F, A, 4, 2)
-    present = jnp.moveaxis(scene.agent_present[:, obs_idx], 0, 2) & scene.agent_valid
+    present = jnp.moveaxis(scene.agent_present[:, obs_idx], 0, 2) & scene.agent_valid[None, None]
     overlap = boxes_intersect(ego[:, :, None], agents) & present  # (T, F, A)
     overlap = overlap & (speed >= config.ttc_stopped_speed)[:, None, None]
 
@@ -529,8 +532,8 @@ def _near_agents(
     corners = ego_box_corners(states[:, :3])  # (T, 4, 2)
     speed = jnp.hypot(states[:, 3], states[:, 4])
     reach = jnp.max(speed) * 0.1 * max(config.ttc_future_steps) + _AGENT_MARGIN
-    lo = corners.min(axis=(0, 1)) - reach
-    hi = corners.max(axis=(0, 1)) + reach
+    lo = corners.min(axis=(0, 1))[None] - reach  # (1, 2) against the (A, 2) extents
+    hi = corners.max(axis=(0, 1))[None] + reach
     near = jnp.all(hi >= extent[0], axis=-1) & jnp.all(lo <= extent[1], axis=-1)
     return near & valid
 
@@ -714,25 +717,77 @@ def pdm_score_states(
     return PDMResult(valid=valid, **out)
 
 
+def _scene_finite(scenes: PDMScene) -> Bool[Array, " B"]:
+    """Per scene: every float field is finite (padding included, see `PDMScene.validate`)."""
+    ok = jnp.ones(scenes.initial_state.shape[:1], bool)
+    for name in _SCENE_FLOAT_FIELDS:
+        value = getattr(scenes, name)
+        ok &= jnp.all(jnp.isfinite(value.reshape(value.shape[0], -1)), axis=-1)
+    return ok
+
+
+_SCENE_FLOAT_FIELDS = (
+    "initial_state",
+    "polygon_vertices",
+    "centerline",
+    "agent_box",
+    "agent_velocity",
+    "reference_poses",
+)
+
+
+def _scene_row(annotation):
+    """A `PDMScene` field's annotation with its batch "..." made the score's (B,)."""
+    return annotation.dtype[Array, "B " + annotation.dim_str.removeprefix("...").strip()]
+
+
+def check_pdm_inputs(
+    scenes: PDMScene,
+    candidates: Float[Array, "B K 8 3"],
+    knot_times: Real[Array, "B 9"] | None = None,
+    query_times: Real[Array, "B 41"] | None = None,
+) -> None:
+    """`pdm_score`'s input checks: dtypes and shapes (B shared), then the scene's values.
+
+    Candidates may hold NaN / inf (such a candidate scores 0 with valid = False); every other
+    float must be finite. Value checks run only on concrete arrays (not under jit).
+    """
+    fields = {"candidates": (candidates, Float[Array, "B K 8 3"])}
+    for name, ann in annotated_fields(PDMScene).items():  # one scene per row: batch (B,)
+        fields[f"scenes.{name}"] = (getattr(scenes, name), _scene_row(ann))
+    if knot_times is not None:
+        fields["knot_times"] = (knot_times, Real[Array, "B 9"])
+    if query_times is not None:
+        fields["query_times"] = (query_times, Real[Array, "B 41"])
+    check_arrays("pdm_score", fields, finite=[f"scenes.{n}" for n in _SCENE_FLOAT_FIELDS])
+    scenes.validate()
+
+
 def pdm_score(
     scenes: PDMScene,
     candidates: Float[Array, "B K 8 3"],
-    knot_times: Float[Array, "B 9"] | None = None,
-    query_times: Float[Array, "B 41"] | None = None,
+    knot_times: Real[Array, "B 9"] | None = None,
+    query_times: Real[Array, "B 41"] | None = None,
     config: PDMConfig = PDMConfig(),
+    check: bool = True,
 ) -> PDMResult:
     """NAVSIM v1.1 PDM score of K candidates per scene, (B, K) everywhere.
 
     candidates: 8 poses (x, y, heading) at 0.5 .. 4 s in the rear-axle frame at t = 0, in the
-    scene's frame convention. Each candidate and `scenes.reference_poses` are simulated
-    (interpolation + LQR + bicycle) from `scenes.initial_state`, then scored; a candidate with
-    any non-finite pose scores 0 everywhere and has valid = False. knot_times / query_times
-    [us] default to the ideal 0.5 s / 0.1 s grid (see `interpolate_proposal`). Jit with
-    `jax.jit(pdm_score, static_argnames="config")`; all shapes are static.
+    scene's frame convention, a float dtype. Each candidate and `scenes.reference_poses` are
+    simulated (interpolation + LQR + bicycle) from `scenes.initial_state`, then scored; a
+    candidate with any non-finite pose scores 0 everywhere and has valid = False, and so does
+    every candidate of a scene with a non-finite float (padding included). knot_times /
+    query_times [us] default to the ideal 0.5 s / 0.1 s grid (see `interpolate_proposal`).
+    check: run `check_pdm_inputs` first (dtypes and shapes at trace time; the scene's values
+    too when the inputs are concrete, i.e. outside jit); False skips it. Jit with
+    `jax.jit(pdm_score, static_argnames=("config", "check"))`; all shapes are static.
     """
     if candidates.ndim != 4 or candidates.shape[-2:] != (8, 3):
         raise ValueError(f"pdm_score: candidates must be (B, K, 8, 3), got {candidates.shape}")
-    valid = jnp.all(jnp.isfinite(candidates), axis=(-2, -1))
+    if check:
+        check_pdm_inputs(scenes, candidates, knot_times, query_times)
+    valid = jnp.all(jnp.isfinite(candidates), axis=(-2, -1)) & _scene_finite(scenes)[:, None]
     candidates = jnp.where(valid[..., None, None], candidates, 0.0)
     poses = jnp.concatenate([scenes.reference_poses[:, None], candidates], axis=1)
     init = scenes.initial_state[:, None]
@@ -784,6 +839,7 @@ __all__ = [
     "ego_areas",
     "ego_areas_culled",
     "no_at_fault_collision",
+    "check_pdm_inputs",
     "pdm_score",
     "pdm_score_states",
     "proposal_metrics",

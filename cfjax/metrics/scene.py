@@ -15,14 +15,13 @@ Enum values are NAVSIM's (fixture README section 2):
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 
 import numpy as np
 from flax import struct
 from jaxtyping import Array, Bool, Float, Int
 
-from cfjax.validation import check_fields, field_specs
+from cfjax.validation import check_dataclass, is_concrete
 
 NUM_OBSERVATION_STEPS = 51  # 0 .. 5 s at 0.1 s: TTC looks ahead up to index 49
 
@@ -64,10 +63,6 @@ STATIC_TYPES = (
 )
 
 
-def _shaped(spec: str):
-    return dataclasses.field(metadata={"shape": spec})
-
-
 @struct.dataclass
 class PDMScene:
     """One scene (or a batch of scenes) for the PDM score.
@@ -89,27 +84,34 @@ class PDMScene:
         at t = 0, scored beside each candidate for EP's normalisation.
     """
 
-    initial_state: Float[Array, "... 11"] = _shaped("... 11")
-    polygon_vertices: Float[Array, "... P V 2"] = _shaped("... P V 2")
-    polygon_vertex_mask: Bool[Array, "... P V"] = _shaped("... P V")
-    polygon_layer: Int[Array, "... P"] = _shaped("... P")
-    polygon_on_route: Bool[Array, "... P"] = _shaped("... P")
-    centerline: Float[Array, "... C 3"] = _shaped("... C 3")
-    centerline_mask: Bool[Array, "... C"] = _shaped("... C")
-    agent_box: Float[Array, "... A 51 5"] = _shaped("... A 51 5")
-    agent_velocity: Float[Array, "... A 51 2"] = _shaped("... A 51 2")
-    agent_present: Bool[Array, "... A 51"] = _shaped("... A 51")
-    agent_type: Int[Array, "... A"] = _shaped("... A")
-    agent_is_dynamic: Bool[Array, "... A"] = _shaped("... A")
-    reference_poses: Float[Array, "... 8 3"] = _shaped("... 8 3")
+    initial_state: Float[Array, "... 11"]
+    polygon_vertices: Float[Array, "... P V 2"]
+    polygon_vertex_mask: Bool[Array, "... P V"]
+    polygon_layer: Int[Array, "... P"]
+    polygon_on_route: Bool[Array, "... P"]
+    centerline: Float[Array, "... C 3"]
+    centerline_mask: Bool[Array, "... C"]
+    agent_box: Float[Array, "... A 51 5"]
+    agent_velocity: Float[Array, "... A 51 2"]
+    agent_present: Bool[Array, "... A 51"]
+    agent_type: Int[Array, "... A"]
+    agent_is_dynamic: Bool[Array, "... A"]
+    reference_poses: Float[Array, "... 8 3"]
 
     @property
     def agent_valid(self) -> Bool[Array, "... A"]:
         return self.agent_type >= 0
 
     def validate(self) -> PDMScene:
-        """Shapes agree, floats are finite, and masks are prefixes of their rows."""
-        check_fields(self, field_specs(PDMScene))
+        """Dtypes and shapes fit the annotations (shared sizes and batch dims), floats are
+        finite, and masks are prefixes of their rows. Padding entries (mask False, layer or
+        type -1) must hold finite values too (the producers write 0): the score computes on
+        every entry and masks afterwards. Under jit only dtypes and shapes are checked."""
+        check_dataclass(self)
+        if not all(
+            is_concrete(getattr(self, n)) for n in ("polygon_vertex_mask", "centerline_mask")
+        ):
+            return self
         for name in ("polygon_vertex_mask", "centerline_mask"):
             mask = np.asarray(getattr(self, name)).astype(np.int8)
             if np.any(np.diff(mask, axis=-1) > 0):

@@ -1,7 +1,7 @@
 """NAVSIM v1.1's simulation of a submitted trajectory: interpolation, LQR tracker, bicycle.
 
 Pipeline (fixture README section 4.1 / 4.2, REFERENCE.md section 7):
-    8 rear-axle poses --local_to_global--> 9 knots (current state + 8 poses)
+    8 rear-axle poses --compose_poses--> 9 knots (current state + 8 poses)
     --linear / angular interpolation--> 41 proposal states at 0.1 s
     --profile fit (once)--> velocity and curvature profiles (40 each)
     --lax.scan over 40 steps: LQR command, `bicycle_step`--> 41 simulated states.
@@ -24,7 +24,6 @@ from cfjax.kinematics import (
     STATE_DIM,
     BicycleParams,
     bicycle_step,
-    local_to_global,
     principal_value,
     wrap_angle,
 )
@@ -94,6 +93,26 @@ def _interp1d(
     return slope * offset[..., None] + y_lo
 
 
+def compose_poses(
+    origin: Float[Array, "... 3"], relative: Float[Array, "... 3"]
+) -> Float[Array, "... 3"]:
+    """nuPlan's `relative_to_absolute_poses`: the pose of the product of SE(2) matrices.
+
+    (x, y) are the translation column of M(origin) @ M(relative), summed in the matrix
+    product's order, and the heading is atan2(M[1, 0], M[0, 0]) of the composed rotation,
+    not wrap(h0 + rh): the two differ by rounding, and where a knot's heading differs from
+    the previous knot's by exactly pi (a pose turned by pi) that rounding decides whether
+    the heading unwrap turns through +pi or -pi.
+    """
+    x0, y0, h0 = origin[..., 0], origin[..., 1], origin[..., 2]
+    rx, ry, rh = relative[..., 0], relative[..., 1], relative[..., 2]
+    c0, s0, cr, sr = jnp.cos(h0), jnp.sin(h0), jnp.cos(rh), jnp.sin(rh)
+    x = (c0 * rx - s0 * ry) + x0
+    y = (s0 * rx + c0 * ry) + y0
+    heading = jnp.arctan2(s0 * cr + c0 * sr, c0 * cr - s0 * sr)
+    return jnp.stack([x, y, heading], -1)
+
+
 def _unwrap(angles: Float[Array, "... N"]) -> Float[Array, "... N"]:
     """numpy's `unwrap` (period 2 pi, discontinuity pi), step for step."""
     dd = jnp.diff(angles, axis=-1)
@@ -133,7 +152,7 @@ def interpolate_proposal(
     knot_times = jnp.broadcast_to(knot_times, batch + (NUM_POSES + 1,))
     query_times = jnp.broadcast_to(query_times, batch + (NUM_STATES,))
 
-    poses = local_to_global(relative_poses, initial_state[..., None, :3])
+    poses = compose_poses(initial_state[..., None, :3], relative_poses)
     linear_cols = jnp.asarray(_LINEAR_COLUMNS)
     first = initial_state[..., linear_cols]
     rest = jnp.zeros(batch + (NUM_POSES, len(_LINEAR_COLUMNS)), dtype)
@@ -220,7 +239,7 @@ def fit_profiles(
     w, b = a * a, a * dh
     lam = params.curvature_rate_penalty / DT**2
     degree = jnp.full((n - 1,), 2.0, dtype).at[-1].set(1.0)
-    diag = w[..., 1:] + lam * degree
+    diag = w[..., 1:] + jnp.broadcast_to(lam * degree, w[..., 1:].shape)
     off = jnp.full(diag.shape, -lam, dtype)
     lower, upper = off.at[..., 0].set(0.0), off.at[..., -1].set(0.0)
     rhs = jnp.stack([b[..., 1:], w[..., 1:]], axis=-1)
@@ -260,7 +279,7 @@ def lqr_command(
     q_long, r_long = params.q_longitudinal, params.r_longitudinal
     accel = -(b_long * q_long) * (v - velocity_ref) / (b_long * q_long * b_long + r_long)
 
-    steps = jnp.arange(params.horizon, dtype=state.dtype)
+    steps = jnp.arange(params.horizon, dtype=state.dtype).reshape((1,) * v.ndim + (-1,))
     v_lin = v[..., None] + accel[..., None] * DT * steps  # (..., H)
 
     def propagate(carry, inputs):
@@ -293,7 +312,7 @@ def lqr_command(
         unroll=True,
     )
     eps = jnp.concatenate([eps[..., :1], wrap_angle(eps[..., 1:])], -1)
-    q_lat = jnp.asarray(params.q_lateral, state.dtype)
+    q_lat = jnp.asarray(params.q_lateral, state.dtype).reshape((1,) * (eps.ndim - 1) + (3,))
     steer_rate = -jnp.sum(resp * q_lat * eps, -1) / (
         jnp.sum(resp * q_lat * resp, -1) + params.r_lateral
     )

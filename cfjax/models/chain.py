@@ -25,6 +25,7 @@ restarts from s = 0, v0.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -87,6 +88,27 @@ class ChainConfig:
 
     def __post_init__(self):
         check_compute_dtype(self.dtype, "ChainConfig")
+        for name in (
+            "d_model",
+            "d_ffn",
+            "num_heads",
+            "num_modes",
+            "num_poses",
+            "refiner_num_heads",
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"ChainConfig.{name}: got {value!r}, wanted an integer >= 1")
+        if self.num_refiner_layers < 0:
+            raise ValueError(
+                f"ChainConfig.num_refiner_layers: got {self.num_refiner_layers}, wanted >= 0"
+            )
+        for name in ("dt", "wheelbase", "max_steer", "control_clamp"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"ChainConfig.{name}: got {value!r}, wanted a finite number > 0")
+        if not 0.0 <= self.dropout_rate < 1.0:
+            raise ValueError(f"ChainConfig.dropout_rate: got {self.dropout_rate}, wanted [0, 1)")
         if self.kinematics not in ("unicycle", "bicycle"):
             raise ValueError(
                 f"ChainConfig.kinematics: got {self.kinematics!r}, wanted 'unicycle' or 'bicycle'"

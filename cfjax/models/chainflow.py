@@ -26,7 +26,7 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 from flax import nnx, struct
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, Bool, Float, Int, Real
 
 from cfjax import diffusion
 from cfjax.kinematics.datatypes import EGO_STATUS_DIM
@@ -35,6 +35,7 @@ from cfjax.models.encoder import EgoEncoder, EncoderConfig, SceneEncoder, stage_
 from cfjax.models.flow import Flow, FlowConfig, FlowContext
 from cfjax.models.layers import check_compute_dtype, compute_dtype
 from cfjax.models.scorer import Scorer, ScorerConfig, ScorerOutput
+from cfjax.validation import check_arrays, check_finite, is_concrete
 
 EVAL_NOISE_SEED = 27  # the release seeds eval noise per scene with this base
 
@@ -144,6 +145,8 @@ class PlanOutput:
     candidates (B, K, P, 3): refined proposals (the proposals when there is no Flow).
     proposals (B, K, P, 3): the Chain's AR proposals. score (B, K): selection score S;
     logits (B, K, 6): scorer heads (nc, dac, ttc, ep, ddc, comfort).
+    valid (B,): the scene's trajectory and scores are finite (False flags a plan poisoned by
+    a non-finite input or parameter; under jit the inputs cannot be checked beforehand).
     """
 
     trajectory: Float[Array, "B P 3"]
@@ -152,6 +155,7 @@ class PlanOutput:
     proposals: Float[Array, "B K P 3"]
     score: Float[Array, "B K"]
     logits: Float[Array, "B K 6"]
+    valid: Bool[Array, " B"]
 
 
 class ChainFlow(nnx.Module):
@@ -207,6 +211,8 @@ class ChainFlow(nnx.Module):
         """Scorer on the candidates; the VLM states are read only with serial_vlm_context."""
         if not self.config.scorer.serial_vlm_context:
             vlm_hidden = vlm_mask = None
+        if vlm_hidden is not None and vlm_mask is not None:  # padding may hold anything
+            vlm_hidden = jnp.where(vlm_mask[..., None], vlm_hidden, jnp.zeros((), vlm_hidden.dtype))
         return self.scorer(candidates, scene, ego_token, vlm_hidden, vlm_mask=vlm_mask)
 
     def plan_from_tokens(
@@ -252,8 +258,11 @@ class ChainFlow(nnx.Module):
             )
         out = self.score(candidates, scene, ego, vlm_hidden, vlm_mask)
         trajectory = jnp.take_along_axis(candidates, out.selected[:, None, None, None], axis=1)
+        valid = jnp.all(jnp.isfinite(trajectory[:, 0]), axis=(1, 2)) & jnp.all(
+            jnp.isfinite(out.score), axis=1
+        )
         return PlanOutput(
-            trajectory[:, 0], out.selected, candidates, proposals, out.score, out.logits
+            trajectory[:, 0], out.selected, candidates, proposals, out.score, out.logits, valid
         )
 
 
@@ -264,12 +273,61 @@ def eval_noise(
     return diffusion.scene_noise(jax.random.key(seed), scene_ids, (num_modes, num_poses, 3))
 
 
+def check_plan_batch(config: ChainFlowConfig, batch: dict, use_flow: bool = True) -> None:
+    """`plan`'s input checks: the keys it reads, their dtypes and shapes (B shared), and, for
+    concrete arrays, finite values. VLM padding tokens (vlm_mask False) may hold anything
+    when the Flow honours the mask (`FlowConfig.honour_vlm_mask`, the default): they are
+    zeroed before use, so only the valid ones must be finite; without it (the release's
+    behaviour) every token is read and must be finite."""
+    if not isinstance(batch, dict):
+        raise TypeError(f"plan: batch must be a dict of arrays, got {type(batch).__name__}")
+    keys = ["ego_status"] + (["scene_id"] if use_flow else [])
+    keys += ["images" if "images" in batch else "bev"]
+    needs_vlm = use_flow and config.flow_context == "vlm"
+    needs_vlm |= config.scorer.serial_vlm_context
+    if needs_vlm:
+        keys += ["vlm_hidden"]
+    missing = [k for k in keys if k not in batch]
+    if missing:
+        raise ValueError(
+            f"plan: batch lacks {missing} (has {sorted(batch)}); it needs 'bev' (B, C, H, W) or "
+            "'images' (B, V, H, W, C), 'ego_status' (B, 11)"
+            + (", 'scene_id' (B,) for the Flow's noise" if use_flow else "")
+            + (", 'vlm_hidden' (B, L, H_vlm) and 'vlm_mask' (B, L)" if needs_vlm else "")
+        )
+    fields = {"ego_status": (batch["ego_status"], Float[Array, "B 11"])}
+    if use_flow:
+        fields["scene_id"] = (batch["scene_id"], Int[Array, " B"])
+    if "images" in batch:
+        fields["images"] = (batch["images"], Real[Array, "B V H W C"])
+    else:
+        fields["bev"] = (batch["bev"], Real[Array, "B C H W"])
+    if needs_vlm or batch.get("vlm_hidden") is not None:
+        fields["vlm_hidden"] = (batch["vlm_hidden"], Float[Array, "B L H_vlm"])
+    if batch.get("vlm_mask") is not None:
+        fields["vlm_mask"] = (batch["vlm_mask"], Bool[Array, "B L"])
+    finite = [n for n in fields if n != "vlm_hidden"]
+    check_arrays("plan: batch", fields, finite=finite)
+    if "vlm_hidden" in fields:
+        mask = batch.get("vlm_mask") if config.flow.honour_vlm_mask else None
+        if mask is not None and not is_concrete(mask):
+            return
+        check_finite("plan: batch", "vlm_hidden", batch["vlm_hidden"], where=mask)
+
+
 def plan_module(
-    model: ChainFlow, batch: dict, num_steps: int | None = None, max_steps: int | None = None
+    model: ChainFlow,
+    batch: dict,
+    num_steps: int | None = None,
+    max_steps: int | None = None,
+    check: bool = True,
 ) -> PlanOutput:
     """Plan with a module (see `plan` for the pure-function form): encode the batch, then
-    `ChainFlow.plan_from_tokens` with the scene's deterministic `eval_noise`."""
+    `ChainFlow.plan_from_tokens` with the scene's deterministic `eval_noise`. `check` runs
+    `check_plan_batch` first (False skips it)."""
     cfg = model.config
+    if check:
+        check_plan_batch(cfg, batch, use_flow=model.flow is not None)
     noise = None
     if model.flow is not None:
         noise = eval_noise(batch["scene_id"], cfg.num_modes, cfg.chain.num_poses)
@@ -280,15 +338,21 @@ def plan_module(
 
 
 def plan(
-    graphdef: nnx.GraphDef, state: nnx.State, batch: dict, num_steps: int | None = None
+    graphdef: nnx.GraphDef,
+    state: nnx.State,
+    batch: dict,
+    num_steps: int | None = None,
+    check: bool = True,
 ) -> PlanOutput:
     """Pure planning function: `jax.jit(plan, static_argnums=(0, 3))(graphdef, state, batch)`.
 
     batch needs "bev" (B, C, H, W) (or "images" (B, V, H, W, C)), "ego_status" (B, 11),
-    "scene_id" (B,) and, with a VLM-conditioned Flow, "vlm_hidden" (B, L, H_vlm) and
-    "vlm_mask" (B, L).
+    "scene_id" (B,) int and, with a VLM-conditioned Flow, "vlm_hidden" (B, L, H_vlm) and
+    "vlm_mask" (B, L). check: `check_plan_batch` on the batch (keys, dtypes and shapes at
+    trace time; finite values when called outside jit); `PlanOutput.valid` flags non-finite
+    plans either way.
     """
-    return plan_module(nnx.merge(graphdef, state), batch, num_steps)
+    return plan_module(nnx.merge(graphdef, state), batch, num_steps, check=check)
 
 
 def trainable_filter(config: ChainFlowConfig, stage: int):

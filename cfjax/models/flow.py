@@ -45,7 +45,7 @@ from jaxtyping import Array, Bool, Float, Int
 from cfjax import diffusion
 from cfjax.kinematics.datatypes import EGO_STATUS_DIM
 from cfjax.models.layers import at_least_f32, cast, check_compute_dtype, compute_dtype
-from cfjax.validation import ShapeChecker, check_fields
+from cfjax.validation import check_arrays, check_dataclass
 
 EGO_FEATURE_START = 3  # the DiT's ego condition is ego_status[3:11] (velocity, accel, command)
 DIT_NORM_EPS = 1e-6  # DiT LayerNorms (no affine parameters) and q/k RMSNorms
@@ -153,7 +153,8 @@ def timestep_sinusoid(t: Int[Array, "..."], dim: int, max_period: float = 10000.
     """
     half = dim // 2
     freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
-    angle = jnp.asarray(t).astype(jnp.float32)[..., None] * freqs
+    t32 = jnp.asarray(t).astype(jnp.float32)
+    angle = t32[..., None] * freqs.reshape((1,) * t32.ndim + (-1,))
     return jnp.concatenate([jnp.sin(angle), jnp.cos(angle)], axis=-1)
 
 
@@ -165,7 +166,7 @@ def rope_inv_freq(head_dim: int, base: float = 10000.0) -> Float[Array, " half"]
 
 def rope_tables(num_positions: int, head_dim: int) -> tuple[Array, Array]:
     """cos / sin tables (N, head_dim) for positions 0..N-1, frequencies repeated [f ; f]."""
-    angle = jnp.arange(num_positions, dtype=jnp.float32)[:, None] * rope_inv_freq(head_dim)
+    angle = jnp.arange(num_positions, dtype=jnp.float32)[:, None] * rope_inv_freq(head_dim)[None]
     angle = jnp.concatenate([angle, angle], axis=-1)
     return jnp.cos(angle), jnp.sin(angle)
 
@@ -176,6 +177,8 @@ def apply_rope(x: Float[Array, "H N hd"], cos: Array, sin: Array) -> Float[Array
     Computed in at least float32 (the tables' dtype), returned in x's dtype.
     """
     a, b = jnp.split(x, 2, axis=-1)
+    lift = (1,) * (x.ndim - cos.ndim)
+    cos, sin = cos.reshape(lift + cos.shape), sin.reshape(lift + sin.shape)
     return (x * cos + jnp.concatenate([-b, a], axis=-1) * sin).astype(x.dtype)
 
 
@@ -189,8 +192,11 @@ def _layer_norm(x: Array, eps: float = DIT_NORM_EPS) -> Array:
 
 
 def _modulate(x: Array, shift: Array, scale: Array) -> Array:
-    """adaLN modulation LN(x) (1 + scale) + shift."""
-    return _layer_norm(x) * (1.0 + scale) + shift
+    """adaLN modulation LN(x) (1 + scale) + shift; shift / scale (D,) apply to every token."""
+    lift = (1,) * (x.ndim - shift.ndim)
+    return _layer_norm(x) * (1.0 + scale.reshape(lift + scale.shape)) + shift.reshape(
+        lift + shift.shape
+    )
 
 
 def _gelu(x: Array) -> Array:
@@ -220,7 +226,8 @@ class HeadRMSNorm(nnx.Module):
     def __call__(self, x: Float[Array, "... hd"]) -> Float[Array, "... hd"]:
         x32 = x.astype(jnp.promote_types(x.dtype, jnp.float32))
         normed = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), -1, keepdims=True) + DIT_NORM_EPS)
-        return (normed * self.scale[...]).astype(x.dtype)
+        scale = self.scale[...].reshape((1,) * (x.ndim - 1) + (-1,))
+        return (normed * scale).astype(x.dtype)
 
 
 class DiTAttention(nnx.Module):
@@ -269,7 +276,7 @@ class DiTAttention(nnx.Module):
         # softmax in at least float32, then the weights back in the compute dtype
         logits = at_least_f32(jnp.einsum("hnd,hld->hnl", q, keys) / math.sqrt(self.head_dim))
         if mask is not None:
-            logits = jnp.where(mask, logits, jnp.asarray(_MASKED, logits.dtype))
+            logits = jnp.where(mask[None, None], logits, jnp.asarray(_MASKED, logits.dtype))
         weights = jax.nn.softmax(logits, axis=-1).astype(values.dtype)
         out = jnp.einsum("hnl,hld->hnd", weights, values)
         if mask is not None:
@@ -313,6 +320,7 @@ class DiTBlock(nnx.Module):
         num_queries: int,
     ) -> Float[Array, "N D"]:
         """One block on N tokens; cross-attention updates only the first `num_queries`."""
+        mod = mod[:, None, :]  # (9, 1, D): each row applies to every token
         x = x + mod[2] * self.self_attn(_modulate(x, mod[0], mod[1]))
         head = x[:num_queries]
         head = head + mod[5] * self.cross_attn(_modulate(head, mod[3], mod[4]), keys, values, mask)
@@ -356,17 +364,20 @@ class FlowContext:
     mask: Bool[Array, "B L"]
 
     def validate(self) -> FlowContext:
-        checker = ShapeChecker("FlowContext")
-        checker.check("pooled", self.pooled, "B D")
-        checker.check("mask", self.mask, "B L")
+        """Dtypes and shapes (B, L, H, hd shared by every block), finite when concrete."""
         if len(self.keys) != len(self.values) or not self.keys:
             raise ValueError(
                 f"FlowContext.keys / values: got {len(self.keys)} / {len(self.values)} blocks, "
                 "wanted the same number >= 1"
             )
+        kv = Float[Array, "B H L hd"]
+        fields = {
+            "pooled": (self.pooled, Float[Array, "B D"]),
+            "mask": (self.mask, Bool[Array, "B L"]),
+        }
         for i, (k, v) in enumerate(zip(self.keys, self.values)):
-            checker.check(f"keys[{i}]", k, "B H L hd")
-            checker.check(f"values[{i}]", v, "B H L hd")
+            fields[f"keys[{i}]"], fields[f"values[{i}]"] = (k, kv), (v, kv)
+        check_arrays("FlowContext", fields)
         return self
 
 
@@ -397,9 +408,7 @@ class FlowTrainOutput:
         return self.clean_sample if self.prediction == "sample" else self.eps_target
 
     def validate(self) -> FlowTrainOutput:
-        names = ("eps_pred", "eps_target", "noisy_sample", "x0_pred", "clean_sample")
-        specs = {n: "B K P 3" for n in names}
-        check_fields(self, {**specs, "decoded": "B K P 3", "timesteps": "B"})
+        check_dataclass(self)
         return self
 
 
@@ -469,6 +478,9 @@ class Flow(nnx.Module):
             if vlm_mask.shape != (b, length):
                 raise ValueError(f"vlm_mask: got shape {vlm_mask.shape}, wanted {(b, length)}")
             mask = vlm_mask.astype(bool)
+            # Masked (padding) tokens may hold anything, NaN included: zero them before the
+            # projection, since 0 * NaN in the masked mean or attention would leak.
+            vlm_hidden = jnp.where(mask[..., None], vlm_hidden, jnp.zeros((), vlm_hidden.dtype))
         tokens = self.vlm_proj(jax.lax.stop_gradient(vlm_hidden))
         # the masked mean sums L tokens: accumulate in at least float32
         tokens32 = at_least_f32(tokens)
@@ -542,7 +554,7 @@ class Flow(nnx.Module):
                 if prop_k is not None:
                     types = cast(self.token_type_embed[...], dtype)
                     p_tok = self.proposal_encoder(prop_k) + position
-                    x = jnp.concatenate([x + types[0], p_tok + types[1]], axis=0)
+                    x = jnp.concatenate([x + types[0:1], p_tok + types[1:2]], axis=0)
                 for blk, mod, k, v in zip(self.blocks, mods, ctx_b.keys, ctx_b.values):
                     x = block_call(blk, x, mod, k, v, mask_b)
                 return self.output(_modulate(x[:num_poses], shift, scale))
