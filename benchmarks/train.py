@@ -113,7 +113,9 @@ def main() -> None:
         data = pathlib.Path(tmp) / "synth"
     config = dataclasses.replace(
         config,
-        data=dataclasses.replace(config.data, path=str(data), train_scenes=128, test_scenes=16),
+        data=dataclasses.replace(
+            config.data, path=str(data), synthetic=True, train_scenes=128, test_scenes=16
+        ),
     )
     manifest = C.ensure_dataset(config.data)
     runs = [

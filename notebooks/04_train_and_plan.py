@@ -96,8 +96,8 @@ else:
     config = dataclasses.replace(
         base,
         workdir=str(folder / "run"),
-        data=dataclasses.replace(base.data, path=str(folder / "data"), train_scenes=64,
-                                 test_scenes=16),
+        data=dataclasses.replace(base.data, path=str(folder / "data"), synthetic=True,
+                                 train_scenes=64, test_scenes=16),
         model=dataclasses.replace(base.model, use_flow=False),
         train=dataclasses.replace(base.train, stage1_steps=steps, stage2_steps=0, batch_size=8,
                                   base_lr=1e-3, log_every=10, checkpoint_every=1000),

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import re
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import load_fixture
+from fixture_config import meta_config
 from flax import nnx
 
 from cfjax import diffusion
@@ -141,15 +143,19 @@ def test_flow_matching_with_exact_velocity_reaches_the_data(num_steps):
 
 def test_scene_noise_is_a_function_of_the_scene_id():
     z = load_fixture("chainflow_official/dit_decoder.npz")
-    seeds = [diffusion.release_scene_seed(str(s), 27) for s in z["input/scenario_tokens"]]
+    meta = meta_config(z)
+    seed = int(meta["diffusion_eval_noise_seed"])
+    shape = (int(meta["proposal_num"]), int(meta["num_poses"]), 3)
+    tokens = z["input/scenario_tokens"]
+    seeds = [diffusion.release_scene_seed(str(s), seed) for s in tokens]
     np.testing.assert_array_equal(np.array(seeds, np.int64), z["input/stable_seeds"])
-    ids = np.array([diffusion.scene_id_from_token(str(s)) for s in z["input/scenario_tokens"]])
-    key = jax.random.key(27)
-    noise = diffusion.scene_noise(key, ids, (8, 8, 3))
-    assert noise.shape == (3, 8, 8, 3)
-    reordered = diffusion.scene_noise(key, ids[::-1], (8, 8, 3))
+    ids = np.array([diffusion.scene_id_from_token(str(s)) for s in tokens])
+    key = jax.random.key(seed)
+    noise = diffusion.scene_noise(key, ids, shape)
+    assert noise.shape == (len(tokens), *shape)
+    reordered = diffusion.scene_noise(key, ids[::-1], shape)
     np.testing.assert_array_equal(reordered, noise[::-1])
-    np.testing.assert_array_equal(diffusion.scene_noise(key, ids[:1], (8, 8, 3))[0], noise[0])
+    np.testing.assert_array_equal(diffusion.scene_noise(key, ids[:1], shape)[0], noise[0])
     assert not np.allclose(noise[0], noise[1])
 
 
@@ -165,7 +171,13 @@ def test_sampling_runs_match_fixture(name):
     """DDIM (N = 4, 12), flow matching (N = 4) and the training forward, official weights."""
     z, flow = _official_flow(name)
     graphdef, state = nnx.split(flow)
-    runs = [n for n in (4, 12) if f"ddim{n}/initial_noise" in z]
+    meta = meta_config(z)
+    assert meta.get("ddim_beta_schedule", "scaled_linear") == "scaled_linear"
+    schedule = diffusion.scaled_linear_schedule(int(meta.get("ddim_num_train_timesteps", 1000)))
+    # Every sampling run the fixture holds (ddim<N>/, fm<N>/), whatever its step counts.
+    runs = sorted(int(m[1]) for k in z if (m := re.fullmatch(r"ddim(\d+)/initial_noise", k)))
+    fm_runs = sorted(int(m[1]) for k in z if (m := re.fullmatch(r"fm(\d+)/initial_noise", k)))
+    assert runs, f"{name} holds no DDIM run"
     ego, vlm, proposals = (
         z["input/ego_status_last"],
         z["input/vlm_hidden_state"],
@@ -184,12 +196,12 @@ def test_sampling_runs_match_fixture(name):
         for n in runs:
             noise = z[f"ddim{n}/initial_noise"]
             _, out[f"ddim{n}"] = diffusion.ddim_sample(
-                eps_fn, noise, SCHEDULE, n, return_trace=True
+                eps_fn, noise, schedule, n, return_trace=True
             )
-            out[f"ddim{n}/decoded"] = fl.sample(proposals, ego, ctx, noise, n, SCHEDULE)
-        if "fm4/initial_noise" in z:
-            out["fm4"] = fl.sample(
-                proposals, ego, ctx, z["fm4/initial_noise"], 4, method="flow_matching"
+            out[f"ddim{n}/decoded"] = fl.sample(proposals, ego, ctx, noise, n, schedule)
+        for n in fm_runs:
+            out[f"fm{n}"] = fl.sample(
+                proposals, ego, ctx, z[f"fm{n}/initial_noise"], n, method="flow_matching"
             )
         out["train"] = fl.train_forward(
             z["train/gt_trajectory"],
@@ -198,7 +210,7 @@ def test_sampling_runs_match_fixture(name):
             ctx,
             z["train/noise"],
             z["train/timesteps"],
-            SCHEDULE,
+            schedule,
         )
         return out
 
@@ -212,11 +224,11 @@ def test_sampling_runs_match_fixture(name):
         assert rel_err(trace.sample_out, z[f"ddim{n}/sample_out_per_step"]) < 1e-3
         assert rel_err(trace.sample_out[-1], z[f"ddim{n}/final_sample"]) < 1e-3
         assert rel_err(out[f"ddim{n}/decoded"], z[f"ddim{n}/decoded_proposals"]) < 1e-3
-    if "fm4/initial_noise" in z:
+    for n in fm_runs:
         np.testing.assert_array_equal(
-            diffusion.flow_matching_timesteps(4), z["fm4/timesteps"][:, 0]
+            diffusion.flow_matching_timesteps(n), z[f"fm{n}/timesteps"][:, 0]
         )
-        assert rel_err(out["fm4"], z["fm4/decoded_proposals"]) < 1e-3
+        assert rel_err(out[f"fm{n}"], z[f"fm{n}/decoded_proposals"]) < 1e-3
     train = out["train"].validate()
     assert rel_err(train.noisy_sample, z["train/noisy_sample"]) < 1e-4
     assert rel_err(train.eps_pred, z["train/pred_eps"]) < 1e-4

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import load_fixture
+from fixture_config import meta_config
 
 from cfjax import kinematics as K
 
@@ -148,12 +149,13 @@ def test_bicycle_chain_variant_matches_unicycle_for_small_steer():
 
 def test_parity_official_chain_integrator():
     z = load_fixture("chainflow_official/ar_decoder.npz")
+    dt = float(meta_config(z)["ar_bicycle_dt"])
     speed0 = np.linalg.norm(z["input/ego_status_last"][:, 3:5], axis=-1)
-    poses, speeds = K.rollout_unicycle(speed0[:, None], z["output/controls"])
+    poses, speeds = K.rollout_unicycle(speed0[:, None], z["output/controls"], dt)
     np.testing.assert_allclose(poses, z["output/poses"], atol=1e-5)
     np.testing.assert_allclose(speeds, z["inter/speed_after_step"], atol=1e-5)
     # v0 = 1e-4 without ego status.
-    poses0, _ = K.rollout_unicycle(0.0, z["output/controls"])
+    poses0, _ = K.rollout_unicycle(0.0, z["output/controls"], dt)
     assert poses0.shape == z["output/poses_no_ego_status"].shape
     # Standalone one-step check (rows 0-7 hit the v >= 0 clamp, rows 8-11 wrap).
     controls = np.stack([z["kin/input_a"], z["kin/input_yaw_rate"]], -1)
