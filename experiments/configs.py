@@ -5,6 +5,7 @@ Launch any of them with `python -m experiments.train <name> [--field.sub=value .
     python -m experiments.train quickstart                       # CPU, synthetic world
     python -m experiments.train quickstart --train.stage2-steps 50 --overwrite
     python -m experiments.train table5_ddim12 --resume
+    python -m experiments.train debug                            # smoke run (tiny world, model)
 
 The ablations mirror the paper's tables on the synthetic world: Table 3 (components),
 Table 4 (residual vs trajectory space; 8 vs 12 DiT blocks), Table 5 (DDIM steps at
@@ -29,6 +30,25 @@ def _quickstart() -> RunConfig:
         description="CPU, synthetic world: stage I then stage II of the small model.",
         model=ModelConfig(flow_prediction="sample"),
     )
+
+
+def _debug() -> RunConfig:
+    # Every part of the pipeline, at the least cost (mostly compilation): a 24-scene world with
+    # 16 x 16 rasters, the tiny model, a few steps of each stage, checkpoints, validation.
+    return RunConfig(
+        name="debug",
+        description="Smoke run: tiny generated world (data/debug), tiny model, 4 + 2 steps.",
+        data=DataConfig(
+            path="data/debug", synthetic=True, train_scenes=16, test_scenes=8, bev_size=16,
+            vlm_dim=8,
+        ),
+        model=ModelConfig(preset="tiny", lora_rank=2, flow_prediction="sample"),
+        train=TrainConfig(
+            stage1_steps=4, stage2_steps=2, batch_size=8, base_lr=2e-3, log_every=1,
+            checkpoint_every=2, keep_checkpoints=2,
+        ),
+        eval=EvalConfig(num_scenes=8, ddim_steps=2, batch_size=4, num_pictures=1),
+    )  # fmt: skip
 
 
 def _paper() -> RunConfig:
@@ -79,6 +99,7 @@ def _ddim(steps: int) -> RunConfig:
 def _registry() -> dict[str, RunConfig]:
     configs = [
         _quickstart(),
+        _debug(),
         _paper(),
         _ablation("table3_chain_only", "Table 3: Chain only (stage I, no Flow).", use_flow=False),
         _ablation(

@@ -8,11 +8,14 @@
    baseline, Chain only (stage I), Chain + Flow (BEV tokens), ChainFlow-VLA (full).
 
 Everything lands in runs/main (eval.json, eval.md, pictures/, per-stage metrics and
-checkpoints). Running it again resumes: finished stages are loaded, not retrained.
+checkpoints). Running it again resumes: finished stages are loaded, not retrained; a changed
+config is refused (`--overwrite` starts over, `--allow-config-change` continues anyway).
+Multi-host: CFJAX_DISTRIBUTED=1 and the variables of `experiments.launch`.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import pathlib
@@ -29,12 +32,14 @@ METHODS = (
 )
 
 
-def main_job(run_dir: str = "runs/main", **overrides) -> dict:
+def main_job(
+    run_dir: str = "runs/main", overwrite: bool = False, allow_config_change: bool = False,
+    **overrides,
+) -> dict:  # fmt: skip
     import jax
     from flax import nnx
 
     from cfjax.training import chainflow as C
-    from cfjax.training import checkpoints as ck
     from cfjax.training import evaluate as ev
 
     jax.config.update("jax_compilation_cache_dir", str(pathlib.Path(".cache/jax").absolute()))
@@ -45,14 +50,18 @@ def main_job(run_dir: str = "runs/main", **overrides) -> dict:
             config, **{section: dataclasses.replace(getattr(config, section), **values)}
         )
     config = dataclasses.replace(config, name="main", workdir=run_dir)
-    root = ck.prepare_run_folder(run_dir, resume=True, overwrite=False)
-    ck.save_json(root / "config.json", dataclasses.asdict(config))
-    manifest = C.ensure_dataset(config.data)
+    how = "python -m experiments.main --overwrite"
+    root, manifest = C.prepare(
+        config, resume=not overwrite, overwrite=overwrite,
+        allow_config_change=allow_config_change, how=how,
+    )  # fmt: skip
     timings = {"data": time.perf_counter() - start}
 
     t = time.perf_counter()
     full = dataclasses.replace(config, workdir=str(root / "vlm"))
-    stage_one, stage_two_vlm, _ = C.train_stages(full, root / "vlm", manifest, None)
+    stage_one, stage_two_vlm, _ = C.train_stages(
+        full, root / "vlm", manifest, None, allow_config_change
+    )
     timings["stage I + stage II (VLM)"] = time.perf_counter() - t
     t = time.perf_counter()
     bev = dataclasses.replace(
@@ -60,12 +69,15 @@ def main_job(run_dir: str = "runs/main", **overrides) -> dict:
         workdir=str(root / "bev"),
         model=dataclasses.replace(config.model, flow_context="bev"),
     )
-    _, stage_two_bev, _ = C.train_stages(bev, root / "bev", manifest, stage_one)
+    _, stage_two_bev, _ = C.train_stages(
+        bev, root / "bev", manifest, stage_one, allow_config_change
+    )
     timings["stage II (BEV)"] = time.perf_counter() - t
 
     t = time.perf_counter()
     n = config.eval.num_scenes
     results = {METHODS[0]: C.evaluate_constant_velocity(config, n)}
+    lead = jax.process_index() == 0
     for name, result in zip(METHODS[1:], (stage_one, stage_two_bev, stage_two_vlm)):
         state = nnx.merge_state(result.params, result.frozen)
         summary, examples = C.evaluate_model(
@@ -73,9 +85,12 @@ def main_job(run_dir: str = "runs/main", **overrides) -> dict:
         )
         results[name] = summary
         tag = name.split(" (")[0].replace(" ", "_").replace("+", "plus").lower()
-        C.draw_examples(examples, root / "pictures", tag)
+        if lead:
+            C.draw_examples(examples, root / "pictures", tag)
     timings["evaluation"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - start
+    if not lead:
+        return results
     table = ev.write_report(root, results)
     (root / "timings.json").write_text(json.dumps(timings, indent=2))
     print(f"\nChainFlow-VLA on the synthetic world ({n} test scenes), mean over scenes in %:")
@@ -85,8 +100,33 @@ def main_job(run_dir: str = "runs/main", **overrides) -> dict:
     return results
 
 
-def main() -> int:
-    main_job()
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m experiments.main",
+        description="The main job (make train): data, stage I, two stage IIs, evaluation in "
+        "runs/main; running it again resumes.",
+    )
+    parser.add_argument("--run-dir", default="runs/main", help="run folder (default runs/main)")
+    parser.add_argument("--overwrite", action="store_true", help="delete the run folder first")
+    parser.add_argument(
+        "--allow-config-change", action="store_true",
+        help="resume although the quickstart config changed since the run started",
+    )  # fmt: skip
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    from experiments.launch import distributed_from_env, reported_errors
+
+    distributed_from_env()  # before any JAX computation
+    usage, faults = reported_errors()
+    try:
+        main_job(
+            args.run_dir, overwrite=args.overwrite, allow_config_change=args.allow_config_change
+        )
+    except usage as err:  # the user's to fix, and the message says how: no traceback
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except faults as err:  # the run stopped; the message names the step and what was kept
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -21,16 +21,13 @@ import pathlib
 import numpy as np
 
 from cfjax.models import chainflow as cf
-from cfjax.models.chain import ChainConfig
-from cfjax.models.encoder import EncoderConfig
-from cfjax.models.flow import FlowConfig
-from cfjax.models.scorer import ScorerConfig
 from cfjax.training import chainflow as C
 from cfjax.training import loop
-from cfjax.training.config import DataConfig, EvalConfig, RunConfig, TrainConfig
+from cfjax.training.config import DataConfig, EvalConfig, ModelConfig, RunConfig, TrainConfig
 
 BEV_SIZE, VLM_DIM, TRAIN_SCENES, TEST_SCENES = 16, 8, 16, 4
 BATCH = 8  # one sample per device on the (data 4, fsdp 2) mesh
+MODEL = ModelConfig(preset="tiny", lora_rank=2)
 
 
 def make_dataset(folder: pathlib.Path) -> dict:
@@ -66,6 +63,7 @@ def run_config(data: pathlib.Path, workdir: pathlib.Path, stage1: int, stage2: i
         name="tiny",
         workdir=str(workdir),
         data=data_config(data),
+        model=MODEL,
         train=TrainConfig(
             stage1_steps=stage1,
             stage2_steps=stage2,
@@ -81,25 +79,10 @@ def run_config(data: pathlib.Path, workdir: pathlib.Path, stage1: int, stage2: i
 
 
 def model_config(manifest: dict, use_flow: bool) -> cf.ChainFlowConfig:
-    """The tiniest ChainFlow that still has every part (see the module docstring)."""
-    channels = len(manifest["bev_channels"])
-    d = 16
-    return cf.ChainFlowConfig(
-        encoder=EncoderConfig(
-            image_size=(BEV_SIZE, BEV_SIZE), patch_size=8, in_channels=channels, width=32,
-            depth=1, num_heads=2, num_registers=1, num_views=1, num_scene_tokens=4, d_model=d,
-            lora_rank=2,
-        ),
-        chain=ChainConfig(
-            d_model=d, d_ffn=32, num_heads=2, num_modes=4, num_refiner_layers=1,
-            refiner_num_heads=1, dropout_rate=0.1,
-        ),
-        flow=FlowConfig(d_model=d, num_heads=2, d_ffn=32, num_blocks=1, vlm_dim=VLM_DIM),
-        scorer=ScorerConfig(d_model=d, d_ffn=32, num_heads=1, num_layers=1),
-        use_flow=use_flow,
-        ddim_steps=2,
-        encoder_pretrained=True,
-    )  # fmt: skip
+    """The tiniest ChainFlow that still has every part (see the module docstring): the
+    library's "tiny" preset, which the `debug` config and the CLI tests use too."""
+    cfg = C.model_config(MODEL, manifest)
+    return cfg if use_flow else dataclasses.replace(cfg, use_flow=False)
 
 
 def stage_spec(
@@ -107,9 +90,8 @@ def stage_spec(
 ) -> loop.StageSpec:
     """The library's stage spec for the tiny model (stage 2 has the Flow)."""
     steps = config.train.stage1_steps if stage == 1 else config.train.stage2_steps
-    spec = C._stage_spec(
-        config, model_config(manifest, use_flow=stage == 2), stage, steps, init_params
-    )
+    model = model_config(manifest, use_flow=stage == 2)
+    spec = C._stage_spec(config, model, stage, steps, init_params, manifest=manifest)
     spec = dataclasses.replace(spec, progress=False)
     if not validate:
         spec = dataclasses.replace(spec, validate=None)

@@ -1,16 +1,15 @@
-"""Real ChainFlow stage-I training in a fresh process (SIGKILL / resume and 2-process tests).
+"""Real ChainFlow stage-I training in a fresh process (the SIGKILL / resume test and the
+1-process reference of the 2-process CLI test).
 
     real_train_worker.py DATA WORKDIR STEPS [--pause S] [--halves N]
-        [--distributed PORT PROCESS_ID NUM_PROCESSES]
 
 Trains stage I of the tiny model of `real_chainflow` with `loop.run_stage` in WORKDIR (the
 library's spec: real objective, online PDM targets; no validation, to save a compilation).
 --pause sleeps before every batch (so a test can kill it mid-run); --halves N feeds the
 global batch as N per-process shards concatenated (the 1-process reference of an N-process
-run). Prints
-"RESUMED" when it restores a checkpoint and writes WORKDIR/final.npz (final{process}.npz
-under --distributed): losses per step, the final trainable parameters gathered from every
-process, and their key paths.
+run). Prints "RESUMED" when it restores a checkpoint and writes WORKDIR/final.npz: losses per
+step, the final trainable parameters and their key paths. (Multi-process runs go through the
+real launcher, `python -m experiments.train`, instead.)
 """
 
 from __future__ import annotations
@@ -21,6 +20,10 @@ import pathlib
 import time
 
 import jax
+import numpy as np
+import real_chainflow as R
+
+from cfjax.training import loop
 
 parser = argparse.ArgumentParser()
 parser.add_argument("data")
@@ -28,23 +31,7 @@ parser.add_argument("workdir")
 parser.add_argument("steps", type=int)
 parser.add_argument("--pause", type=float, default=0.0)
 parser.add_argument("--halves", type=int, default=1)
-parser.add_argument("--distributed", type=int, nargs=3, default=None)
 args = parser.parse_args()
-
-if args.distributed:
-    jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    from cfjax.training import sharding as shd
-
-    port, pid, nproc = args.distributed
-    assert shd.maybe_initialize_distributed(
-        True, coordinator_address=f"127.0.0.1:{port}", num_processes=nproc, process_id=pid
-    )
-
-import numpy as np  # noqa: E402
-import real_chainflow as R  # noqa: E402
-from jax.experimental import multihost_utils  # noqa: E402
-
-from cfjax.training import loop  # noqa: E402
 
 data, workdir = pathlib.Path(args.data), pathlib.Path(args.workdir)
 manifest = R.read_manifest(data)
@@ -72,18 +59,11 @@ class Data:
 
 
 result = loop.run_stage(dataclasses.replace(spec, make_data=Data), workdir / "stage1")
-params = jax.tree.map(
-    lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), result.params
-)
 losses = [row["loss"] for row in R.metrics_log(workdir / "stage1")]
-if jax.process_index() == 0 or args.distributed:
-    name = f"final{jax.process_index()}.npz" if args.distributed else "final.npz"
-    np.savez(
-        workdir / name,
-        losses=np.array(losses),
-        paths=np.array(R.leaf_paths(result.params)),
-        **{f"p{i}": leaf for i, leaf in enumerate(jax.tree.leaves(params))},
-    )
+np.savez(
+    workdir / "final.npz",
+    losses=np.array(losses),
+    paths=np.array(R.leaf_paths(result.params)),
+    **{f"p{i}": np.asarray(leaf) for i, leaf in enumerate(jax.tree.leaves(result.params))},
+)
 print("DONE", result.metrics, flush=True)
-if args.distributed:
-    jax.distributed.shutdown()

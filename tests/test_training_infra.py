@@ -101,9 +101,12 @@ def test_checkpoint_round_trip_and_corrupt_latest_skipped(tmp_path):
         warnings.simplefilter("always")
         restored = ckpt.restore_latest(state)
     assert restored.step == 2
-    assert any("ckpt/3 is unreadable" in str(w.message) for w in caught)
+    assert any("ckpt/3 (step 3) is unreadable" in str(w.message) for w in caught)
     for a, b in zip(jax.tree.leaves(saved[2]), jax.tree.leaves(restored.train_state)):
         np.testing.assert_array_equal(a, np.asarray(b))
+    # The unreadable step was moved aside, so step 3 can be saved again.
+    assert ckpt.steps() == [1, 2]
+    assert [p.name.split("-")[0] for p in (tmp_path / "unreadable").iterdir()] == ["3"]
     ckpt.close()
 
 

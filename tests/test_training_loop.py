@@ -16,6 +16,8 @@ from cfjax.training import state as st
 
 def test_non_finite_loss_stops_and_keeps_last_checkpoint(tmp_path):
     spec = toy_stage(total_steps=20, checkpoint_every=5, poison_step=8)
-    with pytest.raises(st.NonFiniteLossError, match=r"step 8: .*mse=nan"):
+    with pytest.raises(
+        st.NonFiniteLossError, match=r"step 8: .*mse=nan.*newest checkpoint on disk is step 5"
+    ):
         loop.run_stage(spec, tmp_path)
     assert ck.Checkpointer(tmp_path / "checkpoints").steps() == [5]

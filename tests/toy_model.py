@@ -18,9 +18,15 @@ class Toy(nnx.Module):
 
 
 def toy_loss(model: Toy, batch, key):
+    """Mean squared error; a batch with `nan_grad` = 1 gives a finite loss but NaN gradients
+    (d sqrt(u) / du is infinite at u = 0), so the step's update poisons the parameters."""
     noise = 0.01 * jax.random.normal(key, batch["y"].shape)
-    err = model(batch["x"]) - batch["y"] - noise
+    pred = model(batch["x"])
+    err = pred - batch["y"] - noise
     mse = jnp.mean(err**2)
+    if "nan_grad" in batch:
+        g = jnp.mean(batch["nan_grad"])
+        mse = mse + 0.0 * jnp.sqrt(0.0 * jnp.sum(pred) + (1.0 - g))
     return mse, {"mse": mse, "l1": jnp.mean(jnp.abs(err))}
 
 
@@ -49,8 +55,17 @@ class ToyData:
         self.position = int(state["position"])
 
 
-def toy_stage(total_steps: int = 30, checkpoint_every: int = 5, poison_step: int | None = None):
-    """A StageSpec of the toy model; `poison_step` makes that step's batch NaN."""
+def toy_stage(
+    total_steps: int = 30,
+    checkpoint_every: int = 5,
+    poison_step: int | None = None,
+    nan_grad_step: int | None = None,
+    validate=None,
+    **overrides,
+):
+    """A StageSpec of the toy model; `poison_step` makes that step's batch NaN (a NaN loss),
+    `nan_grad_step` gives that step NaN gradients but a finite loss (NaN parameters after it).
+    `validate` replaces the constant validation; `overrides` set other StageSpec fields."""
     from cfjax.training.loop import StageSpec
 
     class Data(ToyData):
@@ -58,9 +73,12 @@ def toy_stage(total_steps: int = 30, checkpoint_every: int = 5, poison_step: int
             batch = super().__next__()
             if poison_step is not None and self.position == poison_step:
                 batch["y"] = batch["y"] * np.nan
+            if nan_grad_step is not None:
+                batch["nan_grad"] = np.full((self.batch_size,), self.position == nan_grad_step,
+                                            np.float32)  # fmt: skip
             return batch
 
-    return StageSpec(
+    fields = dict(
         name="toy",
         make_model=lambda rngs: Toy(rngs),
         trainable=nnx.Param,
@@ -71,6 +89,7 @@ def toy_stage(total_steps: int = 30, checkpoint_every: int = 5, poison_step: int
         base_lr=1e-2,
         log_every=5,
         checkpoint_every=checkpoint_every,
-        validate=lambda g, p, f: {"val_pdms": 0.5},
+        validate=validate or (lambda g, p, f: {"val_pdms": 0.5}),
         progress=False,
     )
+    return StageSpec(**{**fields, **overrides})

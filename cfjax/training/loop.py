@@ -44,6 +44,11 @@ class StageSpec:
     batches (per-process share of the global batch); validate(graphdef, params, frozen) ->
     metrics dict (must contain "val_pdms" for best-checkpoint tracking); init_params rewrites
     the fresh state (e.g. stage II from stage I).
+
+    Checkpoints are saved every `checkpoint_every` steps, at every multiple of
+    `validate_every` (> 0; 0 validates only at the end) and at `total_steps`; validation runs
+    right after the save, so a failing validation never costs the checkpoint. `config` is
+    stored with every checkpoint and must match on resume unless `allow_config_change`.
     """
 
     name: str
@@ -65,6 +70,35 @@ class StageSpec:
     fsdp: int = 1
     config: dict = dataclasses.field(default_factory=dict)
     progress: bool = True
+    validate_every: int = 0
+    allow_config_change: bool = False
+
+    def check(self) -> None:
+        """Raise ValueError naming the first field out of range (before anything is built)."""
+        optim.check_hyperparameters(
+            self.total_steps, self.global_batch, self.base_lr, self.weight_decay,
+            self.warmup_fraction,
+        )  # fmt: skip
+        for name, low in (("log_every", 1), ("checkpoint_every", 1), ("keep_checkpoints", 1),
+                          ("fsdp", 1), ("validate_every", 0)):  # fmt: skip
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ValueError(
+                    f"StageSpec {self.name!r}: {name} must be an integer >= {low}, got {value!r}"
+                )
+
+    def validates_at(self, step: int) -> bool:
+        """Whether validation runs after the checkpoint of `step`."""
+        if self.validate is None:
+            return False
+        return step == self.total_steps or (
+            self.validate_every > 0 and step % self.validate_every == 0
+        )
+
+    def saves_at(self, step: int) -> bool:
+        return (
+            step % self.checkpoint_every == 0 or step == self.total_steps or self.validates_at(step)
+        )
 
 
 @dataclasses.dataclass
@@ -114,8 +148,14 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
     """Train one stage in `workdir`, resuming from its newest readable checkpoint.
 
     The caller applies the --resume / --overwrite rules (`ck.prepare_run_folder`) first.
-    A finished stage (checkpoint at `total_steps`) returns at once with its parameters.
+    Every save checks that parameters and optimiser state are finite first
+    (`st.NonFiniteStateError` otherwise, nothing written). A checkpoint of another layout or
+    config raises `ck.CheckpointMismatchError`; an unreadable one is moved aside (see
+    `ck.Checkpointer.restore_latest`). A finished stage (checkpoint at `total_steps`)
+    returns at once with its parameters and recorded validation metrics; if its validation
+    had failed, only the validation runs again.
     """
+    spec.check()
     # --- Set up mesh, optimiser and state ---------------------------------------------
     mesh = mesh or shd.make_mesh(spec.fsdp)
     tx, schedule = optim.make_optimizer(
@@ -133,32 +173,50 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
     rng = jax.random.key(spec.seed + 1)
 
     # --- Load checkpoint --------------------------------------------------------------
-    ckpt = ck.Checkpointer(workdir / "checkpoints", keep=spec.keep_checkpoints)
-    restored = ckpt.restore_latest(state)
-    start = 0
-    if restored is not None:
-        state = jax.device_put(restored.train_state, shardings)
-        if restored.data_state:
-            data.set_state(restored.data_state)
-        start = restored.step
     lead = jax.process_index() == 0  # the one process that logs
-    writer = MetricWriter(workdir, enabled=lead)
-
-    def save(step: int, metrics: dict[str, float] | None = None) -> None:
-        params = nnx.merge_state(state.params, state.frozen)
-        ckpt.save(step, state, params, data.get_state(), spec.config, metrics)
-
-    # --- Update steps ------------------------------------------------------------------
-    bar = tqdm(
-        total=spec.total_steps,
-        initial=start,
-        desc=spec.name,
-        disable=not (spec.progress and lead),
-        dynamic_ncols=True,
-    )
-    t_last, n_last, rate = time.perf_counter(), start, 0.0
-    step = start
+    ckpt = ck.Checkpointer(workdir / "checkpoints", keep=spec.keep_checkpoints, cleanup_tmp=lead)
+    writer = None
+    bar = None
     try:
+        restored = ckpt.restore_latest(state, spec.config, spec.allow_config_change)
+        start = 0
+        if restored is not None:
+            state = jax.device_put(restored.train_state, shardings)
+            if restored.data_state:
+                data.set_state(restored.data_state)
+            start = restored.step
+        writer = MetricWriter(workdir, enabled=lead)
+
+        def save(step: int) -> None:
+            params = nnx.merge_state(state.params, state.frozen)
+            ckpt.save(step, state, params, data.get_state(), spec.config)
+
+        def validate(step: int) -> dict[str, float]:
+            metrics = {
+                k: float(v) for k, v in spec.validate(graphdef, state.params, state.frozen).items()
+            }
+            ckpt.record_metrics(step, metrics)
+            prefix = "final/" if step == spec.total_steps else ""
+            writer.write(step, {f"{prefix}{k}": v for k, v in metrics.items()})
+            return metrics
+
+        final_metrics: dict[str, float] = {}
+        if restored is not None and spec.validates_at(start):
+            if restored.metrics is None:  # saved, but its validation failed or was cut short
+                restored.metrics = validate(start)
+            if start == spec.total_steps:
+                final_metrics = restored.metrics
+
+        # --- Update steps ------------------------------------------------------------------
+        bar = tqdm(
+            total=spec.total_steps,
+            initial=start,
+            desc=spec.name,
+            disable=not (spec.progress and lead),
+            dynamic_ncols=True,
+        )
+        t_last, n_last, rate = time.perf_counter(), start, 0.0
+        step = start
         for step in range(start + 1, spec.total_steps + 1):
             batch = shd.shard_batch(next(data), mesh)
             state, metrics = train_step(state, batch, rng)
@@ -167,7 +225,8 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
             loss_ok = math.isfinite(float(metrics["loss"]))
             if not loss_ok or step % spec.log_every == 0 or step == spec.total_steps:
                 host = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                st.check_finite(host, step)
+                if not loss_ok:
+                    st.check_finite(host, step, ckpt.describe_newest())
                 now = time.perf_counter()
                 rate = (step - n_last) * spec.global_batch / max(now - t_last, 1e-9)
                 t_last, n_last = now, step
@@ -177,17 +236,17 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
                     loss=f"{host['loss']:.3f}", lr=f"{host['lr']:.1e}", sps=f"{rate:.1f}"
                 )
             bar.update(1)
-            if step % spec.checkpoint_every == 0 and step < spec.total_steps:
+            # --- Save, then validate: a validation error never costs the checkpoint --------
+            if spec.saves_at(step):
                 save(step)
-        # --- Validate and save the final step ----------------------------------------
-        final_metrics: dict[str, float] = {}
-        if spec.validate is not None:
-            final_metrics = spec.validate(graphdef, state.params, state.frozen)
-            writer.write(step, {f"final/{k}": v for k, v in final_metrics.items()})
-        if start < spec.total_steps or restored is None:
-            save(spec.total_steps, {ck.BEST_METRIC: final_metrics.get(ck.BEST_METRIC, 0.0)})
+            if spec.validates_at(step):
+                metrics = validate(step)
+                if step == spec.total_steps:
+                    final_metrics = metrics
     finally:
-        bar.close()
-        writer.close()
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
         ckpt.close()
     return StageResult(graphdef, state.params, state.frozen, step, final_metrics, rate)

@@ -36,6 +36,10 @@ class NonFiniteLossError(FloatingPointError):
     """Raised on the host when a train step returns a non-finite loss term."""
 
 
+class NonFiniteStateError(NonFiniteLossError):
+    """Raised before a save when a parameter or optimiser-state leaf is not finite."""
+
+
 def _strong(x):
     return jax.lax.convert_element_type(x, jnp.result_type(x)) if hasattr(x, "dtype") else x
 
@@ -112,15 +116,17 @@ def make_train_step(
     )
 
 
-def check_finite(metrics: dict[str, Any], step: int) -> None:
-    """Raise `NonFiniteLossError` naming the step and the first non-finite loss term."""
+def check_finite(metrics: dict[str, Any], step: int, newest: str | None = None) -> None:
+    """Raise `NonFiniteLossError` naming the step and the first non-finite loss term.
+
+    `newest`: a phrase naming the newest checkpoint on disk, for the message (the caller
+    knows it; default: "the last saved checkpoint is left as it was").
+    """
     bad = [k for k, v in metrics.items() if not bool(jnp.all(jnp.isfinite(v)))]
     if bad:
         terms = ", ".join(f"{k}={float(jnp.asarray(metrics[k]).ravel()[0])}" for k in bad)
-        raise NonFiniteLossError(
-            f"non-finite loss at step {step}: {terms}; stopping. The last saved checkpoint "
-            "is left as it was."
-        )
+        newest = newest or "the last saved checkpoint is left as it was"
+        raise NonFiniteLossError(f"non-finite loss at step {step}: {terms}; stopping, {newest}.")
 
 
 def merge_pure(dst: dict, src: dict, path: tuple[str, ...] = ()) -> tuple[dict, list[str]]:
