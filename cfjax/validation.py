@@ -138,8 +138,11 @@ def check_dataclass(obj: Any, finite: bool | Iterable[str] = True) -> None:
 
 
 def check_scalar(owner: str, name: str, value, *, positive: bool = False) -> None:
-    """A concrete Python / NumPy scalar must be finite (and > 0 with `positive`)."""
-    if not is_concrete(value) or np.ndim(value) != 0:
+    """A scalar: any array of rank > 0 is refused (also under jit, where the shape is known);
+    a concrete one must be finite (and > 0 with `positive`)."""
+    if np.ndim(value) != 0:
+        raise ValueError(f"{owner}: {name} must be a scalar, got shape {tuple(np.shape(value))}")
+    if not is_concrete(value):
         return
     v = float(value)
     if not np.isfinite(v) or (positive and v <= 0):

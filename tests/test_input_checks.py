@@ -139,6 +139,11 @@ def test_rollout_unicycle_rejects_wrong_control_columns_and_dt():
     for dt in (0.0, -0.5, float("nan"), float("inf")):
         with pytest.raises(ValueError, match=r"rollout_unicycle: dt must be a finite number > 0"):
             K.rollout_unicycle(speed0, jnp.zeros((2, 8, 2)), dt=dt)
+    # One step length for the whole rollout: an array is not silently broadcast over modes.
+    with pytest.raises(ValueError, match=r"rollout_unicycle: dt must be a scalar, got shape"):
+        K.rollout_unicycle(speed0, jnp.zeros((2, 8, 2)), dt=np.array([0.5, 0.5]))
+    with pytest.raises(ValueError, match=r"dt must be a scalar"):
+        jax.jit(K.rollout_unicycle)(speed0, jnp.zeros((2, 8, 2)), jnp.full((2,), 0.5))
     with pytest.raises(
         ValueError, match=r"rollout_unicycle\.speed0: got float32 shape \(3,\).*batch=\(2,\)"
     ):
