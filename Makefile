@@ -27,8 +27,8 @@ lint: $(STAMP)
 # the longest files first). The multidevice tests need 8 fake devices in their own process.
 test: $(STAMP)
 	$(MAKE) lint
-	JAX_PLATFORMS=cpu $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
-	JAX_PLATFORMS=cpu XLA_FLAGS=--xla_force_host_platform_device_count=8 \
+	JAX_PLATFORMS=cpu JAX_NUMPY_RANK_PROMOTION=raise $(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
+	JAX_PLATFORMS=cpu JAX_NUMPY_RANK_PROMOTION=raise XLA_FLAGS=--xla_force_host_platform_device_count=8 \
 		$(PY) -m pytest -q -m multidevice
 
 train: $(STAMP)

@@ -43,43 +43,17 @@ def x64():
 
 
 # Implicit rank promotion ((B, T) + (T,) broadcast by prepending axes) hides shape bugs, so
-# tests run with it as an error (JAX_NUMPY_RANK_PROMOTION=raise). The files below are not yet
-# audited (their tests or the library code they reach still broadcast implicitly) and run
-# with "allow" until they are; set CFJAX_RANK_PROMOTION=raise to run them strictly too.
-RANK_PROMOTION_PENDING = frozenset(
-    {
-        "test_bf16.py",
-        "test_chain.py",
-        "test_chainflow.py",
-        "test_data.py",
-        "test_encoder.py",
-        "test_experiments.py",
-        "test_flow.py",
-        "test_flow_remat.py",
-        "test_losses.py",
-        "test_multidevice_kinematics.py",
-        "test_notebooks.py",
-        "test_pdm_comfort.py",
-        "test_pdm_geometry.py",
-        "test_pdm_oracle.py",
-        "test_real_multidevice.py",
-        "test_real_training.py",
-        "test_scorer.py",
-        "test_training_infra.py",
-        "test_training_loop.py",
-        "test_world.py",
-    }
-)
+# the suite runs with it as an error. The variable is set here, before any test imports JAX,
+# so that worker processes (real-model workers, notebook kernels, CLI runs) inherit it; the
+# fixture also holds this process to it even if a plugin imported JAX first.
+os.environ.setdefault("JAX_NUMPY_RANK_PROMOTION", "raise")
 
 
 @pytest.fixture(autouse=True)
-def _rank_promotion(request):
+def _rank_promotion():
     import jax
 
-    pending = request.node.path.name in RANK_PROMOTION_PENDING
-    strict = os.environ.get("CFJAX_RANK_PROMOTION", "").lower() == "raise"
-    mode = os.environ.get("JAX_NUMPY_RANK_PROMOTION", "raise")
-    with jax.numpy_rank_promotion("allow" if pending and not strict else mode):
+    with jax.numpy_rank_promotion(os.environ["JAX_NUMPY_RANK_PROMOTION"]):
         yield
 
 

@@ -134,7 +134,7 @@ def test_ego_encoder_is_a_linear_map():
     x = normal(1, (3, 11))
     out = ego(x)
     assert out.shape == (3, 1, 8)
-    want = x @ ego.proj.kernel[...] + ego.proj.bias[...]
+    want = x @ ego.proj.kernel[...] + ego.proj.bias[...][None]
     np.testing.assert_allclose(out[:, 0], want, rtol=1e-5, atol=1e-6)
 
 

@@ -220,11 +220,6 @@ def _plan_batch(b: int = 2):
     }
 
 
-# The model code (cfjax/models) still broadcasts implicitly (e.g. a (D,) scale times (B, N, D)).
-_MODELS_PROMOTE = jax.numpy_rank_promotion("allow")
-
-
-@_MODELS_PROMOTE
 def test_plan_masked_vlm_padding_cannot_leak(tiny):
     _, graphdef, state, jplan = tiny
     batch = _plan_batch()
@@ -243,7 +238,6 @@ def test_plan_masked_vlm_padding_cannot_leak(tiny):
         )
 
 
-@_MODELS_PROMOTE
 def test_plan_flags_non_finite_inputs(tiny):
     _, graphdef, state, jplan = tiny
     batch = _plan_batch()

@@ -21,7 +21,9 @@ def test_sharded_rollout_equals_single_device():
     assert jax.device_count() == 8, "run with XLA_FLAGS=--xla_force_host_platform_device_count=8"
     mesh = jax.make_mesh((8,), ("data",))
     key = jax.random.key(0)
-    controls = jax.random.normal(key, (16, 64, 8, 2)) * jnp.array([1.0, 0.2])
+    # Per-column scale as (1, 1, 1, 2): the suite runs with implicit rank promotion as an error.
+    scale = jnp.array([1.0, 0.2]).reshape(1, 1, 1, 2)
+    controls = jax.random.normal(key, (16, 64, 8, 2)) * scale
     speed0 = jax.random.uniform(jax.random.key(1), (16, 1), maxval=15.0)
     expected = K.rollout_unicycle(speed0, controls)
     spec = NamedSharding(mesh, P("data"))

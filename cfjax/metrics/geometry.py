@@ -170,7 +170,7 @@ def points_in_polygons_by_edges(
     if num_polygons > 32:
         raise ValueError(f"points_in_polygons_by_edges: at most 32 polygons, got {num_polygons}")
     inside = points_in_polygons_bits(points, edges, slot)
-    shifts = jnp.arange(num_polygons, dtype=jnp.uint32)
+    shifts = jnp.arange(num_polygons, dtype=jnp.uint32).reshape((1,) * inside.ndim + (-1,))
     return (jnp.right_shift(inside[..., None], shifts) & 1) == 1
 
 

@@ -280,7 +280,7 @@ class ARDecoder(nnx.Module):
             time_emb, key = xs
             key_attn, key_ffn = split_key(key, 2)
             state_emb = self.state_embed(lax.stop_gradient(pose))
-            q = h + time_emb + state_emb
+            q = h + time_emb[None, None] + state_emb  # time_emb (D,) as (1, 1, D)
             q = self.cross_norm(q + self.cross_attn.attend(q, keys, values, scene_mask, key_attn))
             q = self.ffn_norm(q + self.ffn(q, key_ffn))
             raw = at_least_f32(self.delta_head(q))

@@ -149,7 +149,8 @@ class ViTBlock(nnx.Module):
         self.ls2 = nnx.Param(jnp.full((w,), config.layerscale_init))
 
     def __call__(self, x: Float[Array, "N L W"]) -> Float[Array, "N L W"]:
-        ls1, ls2 = (cast(ls[...], self.dtype) for ls in (self.ls1, self.ls2))
+        # LayerScale (W,) as (1, 1, W): no implicit rank promotion
+        ls1, ls2 = (cast(ls[...], self.dtype)[None, None] for ls in (self.ls1, self.ls2))
         x = x + ls1 * self.attn(self.norm1(x))
         return x + ls2 * self.mlp(self.norm2(x))
 

@@ -137,7 +137,8 @@ def sincos_embedding(positions: Float[Array, "*N"], dim: int) -> Float[Array, "*
         raise ValueError(f"sincos_embedding: dim must be even, got {dim}")
     half = dim // 2
     freqs = jnp.exp(-math.log(10000.0) * jnp.arange(half, dtype=jnp.float32) / half)
-    angles = jnp.asarray(positions, jnp.float32)[..., None] * freqs
+    positions = jnp.asarray(positions, jnp.float32)
+    angles = positions[..., None] * freqs.reshape((1,) * positions.ndim + (half,))
     return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], -1)
 
 
@@ -202,7 +203,8 @@ class MultiheadAttention(nnx.Module):
         kernel = self.in_proj.kernel[...][:, part * d : (part + 1) * d]
         bias = self.in_proj.bias[...][part * d : (part + 1) * d]
         x, kernel, bias = (cast(a, self.dtype) for a in (x, kernel, bias))
-        return self._heads(x @ kernel + bias)
+        # bias as (1, ..., 1, D): no implicit rank promotion (the suite makes it an error)
+        return self._heads(x @ kernel + bias.reshape((1,) * (x.ndim - 1) + (-1,)))
 
     def project_kv(
         self, context: Float[Array, "*B N D"]
