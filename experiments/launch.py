@@ -86,3 +86,20 @@ def reported_errors() -> tuple[tuple[type[BaseException], ...], tuple[type[BaseE
     )  # fmt: skip
     faults = (ck.CheckpointWriteError, st.NonFiniteLossError)
     return usage, faults
+
+
+def exit_code(fn, *args, **kwargs) -> int:
+    """Run `fn`; a `reported_errors` error is printed as one `error: ...` line (no traceback)
+    and becomes exit code 2 (the user's to fix) or 1 (the run stopped); success is 0."""
+    import sys
+
+    usage, faults = reported_errors()
+    try:
+        fn(*args, **kwargs)
+    except usage as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except faults as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    return 0

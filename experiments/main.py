@@ -113,21 +113,13 @@ def main(argv: list[str] | None = None) -> int:
         help="resume although the quickstart config changed since the run started",
     )  # fmt: skip
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    from experiments.launch import distributed_from_env, reported_errors
+    from experiments.launch import distributed_from_env, exit_code
 
     distributed_from_env()  # before any JAX computation
-    usage, faults = reported_errors()
-    try:
-        main_job(
-            args.run_dir, overwrite=args.overwrite, allow_config_change=args.allow_config_change
-        )
-    except usage as err:  # the user's to fix, and the message says how: no traceback
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except faults as err:  # the run stopped; the message names the step and what was kept
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    return 0
+    return exit_code(
+        main_job, args.run_dir, overwrite=args.overwrite,
+        allow_config_change=args.allow_config_change,
+    )  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -94,18 +94,9 @@ def run(argv: list[str]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from experiments.launch import reported_errors
+    from experiments.launch import exit_code
 
-    usage, faults = reported_errors()
-    try:
-        run(sys.argv[1:] if argv is None else argv)
-    except usage as err:  # the user's to fix, and the message says how: no traceback
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except faults as err:  # the run stopped; the message names the step and what was kept
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    return 0
+    return exit_code(run, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":
