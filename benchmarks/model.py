@@ -2,15 +2,19 @@
 
     python benchmarks/model.py                    # the run recorded in results/model.json
     python benchmarks/model.py --budget-s 300     # stop starting new plan cases after 300 s
+    python benchmarks/model.py --batches 1 --steps 4 --no-train   # the 4 x 256 / 4 x 2800 rows
 
 `plan` runs on the `paper` preset (d 256, K 64, 4 refiner layers, 12 DiT blocks, ViT-S/14
 with registers and LoRA rank 32) with its image input reduced to one BEV-style view of
 224 x 224 at patch 14 (256 patches): the release's 4 cameras at 1148 x 672 (3936 patches per
 view) do not fit this CPU's time budget. The VLM context is 2800 x 1536 (the real cache) or
 256 x 1536, bfloat16 as stored. Parameters are random (their values do not change the work).
-Latency: jitted, one warm-up call, then the median of `repeats` calls (a single call, no
-warm-up, where the hand FLOP count predicts more than `slow_s` at the last achieved rate).
-Cases run cheapest first; a case predicted to end after `budget_s` is skipped and listed.
+Latency: jitted, compiled first, then one warm-up call and the median of `repeats` (>= 3)
+calls (`benchmarks/common.median_time`). Cases run cheapest first; a case predicted to end
+after `budget_s` is skipped and listed. The 2048^3 float32 matmul reference and the load
+average are measured at the start and at the end of the run; the results JSON carries them
+with the commit (`common.write_json`). Model construction is timed too: `nnx.eval_shape` of
+the paper preset and `layers.jit_init` (one compiled initialiser) of the benchmarked model.
 
 The FLOP floor counts only matmul / attention multiply-adds (2 FLOPs each) of the encoder,
 the Chain, the DiT x N and the scorer, as written out in `plan_flops`; XLA's cost analysis of
@@ -20,16 +24,15 @@ floor. `plan`'s N is a traced argument (`max_steps` = the largest N): one compil
 (B, L) serves both N. The train step is value_and_grad of
 `cfjax.training.objectives.stage_two_loss` (fixed scorer targets, no online PDM) on the small
 preset with a fake batch unless a data set exists at data/synth. Achieved FLOP/s is against
-a 2048^3 float32 matmul timed in the same run. Writes benchmarks/results/model.json.
+the mean of the two matmul references. Writes benchmarks/results/model.json.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import pathlib
-import platform
+import sys
 import time
 
 import jax
@@ -38,8 +41,12 @@ import numpy as np
 import tyro
 from flax import nnx
 
-from cfjax.models import chainflow as cf
-from cfjax.training.objectives import stage_two_loss
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from common import environment, matmul_reference, median_time, write_json  # noqa: E402
+
+from cfjax.models import chainflow as cf  # noqa: E402
+from cfjax.models.layers import count_params, jit_init  # noqa: E402
+from cfjax.training.objectives import stage_two_loss  # noqa: E402
 
 RESULTS = pathlib.Path(__file__).resolve().parent / "results" / "model.json"
 
@@ -50,8 +57,7 @@ class Args:
     steps: tuple[int, ...] = (4, 12)
     vlm_lengths: tuple[int, ...] = (256, 2800)
     image_size: int = 224
-    repeats: int = 3
-    slow_s: float = 8.0  # predicted seconds per call above which one timed call is enough
+    repeats: int = 3  # timed calls per case after one warm-up (>= 3)
     budget_s: float = 480.0  # no plan case starts that is predicted to end after this
     train_batch: int = 8
     train: bool = True  # time the train step (False: plan cases only)
@@ -141,24 +147,6 @@ def cost_flops(compiled) -> float | None:
     return float(cost["flops"]) if cost and "flops" in cost else None
 
 
-def median_time(fn, repeats: int) -> tuple[float, list[float]]:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), times
-
-
-def matmul_rate(n: int = 2048, repeats: int = 5) -> float:
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
-    f = jax.jit(jnp.matmul)
-    jax.block_until_ready(f(a, b))
-    t, _ = median_time(lambda: f(a, b), repeats)
-    return 2 * n**3 / t
-
-
 def bench_config(image_size: int) -> cf.ChainFlowConfig:
     base = cf.ChainFlowConfig.paper()
     patch = base.encoder.patch_size
@@ -210,18 +198,28 @@ def train_batch(cfg: cf.ChainFlowConfig, batch: int) -> tuple[dict, str]:
 
 def main(args: Args) -> dict:
     start = time.perf_counter()
-    rate = matmul_rate()
-    print(f"float32 2048^3 matmul: {rate / 1e9:.1f} GFLOP/s")
+    env_start = environment()
+    ref_start = matmul_reference()
+    load = env_start["load_average"]
+    print(f"float32 2048^3 matmul: {ref_start['gflops']:.1f} GFLOP/s, load {load}")
+    rate = ref_start["gflops"] * 1e9  # replaced by the mean of start and end below
 
     paper = cf.ChainFlowConfig.paper()
-    paper_params = cf.count_params(nnx.eval_shape(lambda: cf.ChainFlow(paper, rngs=nnx.Rngs(0))))
+    t0 = time.perf_counter()
+    paper_abstract = nnx.eval_shape(lambda: cf.ChainFlow(paper, rngs=nnx.Rngs(0)))
+    construction = {"paper_eval_shape_s": time.perf_counter() - t0}
+    paper_params = count_params(paper_abstract)
     cfg = bench_config(args.image_size)
+    t0 = time.perf_counter()
+    jax.block_until_ready(nnx.state(jit_init(lambda: cf.ChainFlow(cfg, rngs=nnx.Rngs(0)))))
+    construction["benchmarked_jit_init_s"] = time.perf_counter() - t0
+    print(f"construction: {construction}")
     abstract = nnx.eval_shape(lambda: cf.ChainFlow(cfg, rngs=nnx.Rngs(0)))
-    bench_params = cf.count_params(abstract)
+    bench_params = count_params(abstract)
     graphdef, abstract_state = nnx.split(abstract)
     state = random_state(graphdef, abstract_state)
     parts = {
-        name: cf.count_params(getattr(abstract, name))
+        name: count_params(getattr(abstract, name))
         for name in ("encoder", "ego_encoder", "chain", "flow", "scorer")
     }
     print(f"paper preset (4 x 672 x 1148): {paper_params:,} parameters")
@@ -245,11 +243,11 @@ def main(args: Args) -> dict:
         tcompiled = step.lower(tstate, tbatch, key).compile()
         tcompile = time.perf_counter() - t0
         txla = cost_flops(tcompiled)
-        jax.block_until_ready(tcompiled(tstate, tbatch, key))
-        tmed, ttimes = median_time(lambda: tcompiled(tstate, tbatch, key), 5)
+        timing = median_time(lambda: tcompiled(tstate, tbatch, key), repeats=5)
+        tmed = timing["median_s"]
         train = {
             "preset": "small", "batch": args.train_batch, "data": source,
-            "params": cf.count_params(tabstract), "median_s": tmed, "times_s": ttimes,
+            "params": count_params(tabstract), **timing,
             "compile_s": tcompile, "xla_flops": txla,
             "achieved_flops_per_s": (txla or 0) / tmed,
             "fraction_of_matmul_rate": (txla or 0) / tmed / rate,
@@ -276,10 +274,10 @@ def main(args: Args) -> dict:
         total = sum(floor.values())
         elapsed = time.perf_counter() - start
         # Predict the case's time from the last achieved rate (a third of the matmul rate
-        # before any): calls, plus a compilation like the last one for a new (B, L).
+        # before any): warm-up and timed calls, plus a compilation like the last one for a
+        # new (B, L).
         achieved = rows[-1]["achieved_flops_per_s"] if rows else rate / 3
-        slow = total / achieved > args.slow_s
-        predicted = (1 if slow else args.repeats + 1) * total / achieved
+        predicted = (args.repeats + 1) * total / achieved
         if (b, length) not in compiled_for:
             predicted += max((r["compile_s"] for r in rows), default=60.0)
         if elapsed + predicted > args.budget_s:
@@ -299,31 +297,39 @@ def main(args: Args) -> dict:
             compile_s = time.perf_counter() - t0
         compiled = compiled_for[(b, length)]
         xla = cost_flops(compiled)
-        if not slow:  # a call of many seconds needs no warm-up: one timed call
-            jax.block_until_ready(compiled(state, batch, steps))
-        repeats = 1 if slow else args.repeats
-        med, times = median_time(lambda: compiled(state, batch, steps), repeats)  # noqa: B023
+        timing = median_time(lambda: compiled(state, batch, steps), repeats=args.repeats)  # noqa: B023
+        med = timing["median_s"]
         row = {
-            "batch": b, "ddim_steps": n, "vlm_len": length, "median_s": med, "times_s": times,
+            "batch": b, "ddim_steps": n, "vlm_len": length, **timing,
             "compile_s": compile_s, "floor_flops": total, "floor_parts": floor,
             "floor_s_at_matmul_rate": total / rate, "xla_flops_loop_bodies_once": xla,
             "achieved_flops_per_s": total / med, "fraction_of_matmul_rate": total / med / rate,
         }  # fmt: skip
         rows.append(row)
         print(
-            f"plan B={b:2d} N={n:2d} L={length:5d}: {med * 1e3:9.1f} ms (x{repeats}), "
+            f"plan B={b:2d} N={n:2d} L={length:5d}: {med * 1e3:9.1f} ms (x{args.repeats}), "
             f"compile {compile_s:5.1f} s, floor {total / 1e9:8.1f} GFLOP, XLA "
             f"{(xla or 0) / 1e9:8.1f} GFLOP, {total / med / 1e9:6.1f} GFLOP/s "
             f"({100 * total / med / rate:4.1f}% of matmul)"
         )
 
+    ref_end = matmul_reference()
+    rate = 0.5 * (ref_start["gflops"] + ref_end["gflops"]) * 1e9
+    for r in rows:  # shares against the mean of the start and end references
+        r["fraction_of_matmul_rate"] = r["achieved_flops_per_s"] / rate
+        r["floor_s_at_matmul_rate"] = r["floor_flops"] / rate
+    if train is not None:
+        train["fraction_of_matmul_rate"] = train["achieved_flops_per_s"] / rate
+    print(
+        f"float32 2048^3 matmul at the end: {ref_end['gflops']:.1f} GFLOP/s, load {os.getloadavg()}"
+    )
     result = {
-        "machine": {
-            "platform": platform.platform(), "cpus": os.cpu_count(),
-            "load_avg": os.getloadavg(), "jax": jax.__version__,
-            "device": str(jax.devices()[0]),
-        },
+        "load_average_start": env_start["load_average"],
+        "load_average_end": [round(x, 2) for x in os.getloadavg()],
+        "matmul_reference_start": ref_start,
+        "matmul_reference_end": ref_end,
         "matmul_flops_per_s": rate,
+        "construction": construction,
         "params": {"paper_preset": paper_params, "benchmarked": bench_params, "parts": parts},
         "plan_config": {
             "preset": "paper", "views": 1, "image_size": cfg.encoder.image_size,
@@ -336,8 +342,7 @@ def main(args: Args) -> dict:
         "train_step": train,
         "total_s": time.perf_counter() - start,
     }  # fmt: skip
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1, default=float))
+    write_json("model", result, args.out)
     print_table(result)
     print(f"wrote {args.out} ({result['total_s']:.0f} s)")
     return result

@@ -6,6 +6,8 @@
 It also scores the expert and the stored reference of `pdm_scenes` test scenes with the PDM
 score (`cfjax.metrics.pdm_score`) and reports the distribution (mean, share of perfect scores).
 
+It also times the twin split (`--twin-pairs`, both scenes of a pair from one planning pass).
+
 Writes benchmarks/results/world.json with the machine's load average beside the numbers:
 the helpers of this project share 2 cores, so wall-clock rates depend on what else runs.
 """
@@ -34,6 +36,7 @@ class Args:
     batch_size: int = 32
     load_batches: int = 100
     single_scenes: int = 200
+    twin_pairs: int = 50  # twin-split pairs timed in one process (0: skip)
     pdm_scenes: int = 256
     out: str = "benchmarks/results/world.json"
 
@@ -96,6 +99,18 @@ def main(args: Args) -> dict:
         "cpu_ms_per_scene": 1e3 * cpu / args.single_scenes,
         "load_average_before": load0,
     }
+    if args.twin_pairs:
+        import cfjax.world.generator as gen_mod
+
+        if hasattr(gen_mod, "TWIN_SPLIT"):  # absent in schema-v1 versions
+            t_wall, t_cpu = time.perf_counter(), time.process_time()
+            generate_scenes(0, gen_mod.TWIN_SPLIT, range(2 * args.twin_pairs), cfg, enc)
+            wall, cpu = time.perf_counter() - t_wall, time.process_time() - t_cpu
+            result["twin_split"] = {
+                "pairs": args.twin_pairs,
+                "scenes_per_s_wall": 2 * args.twin_pairs / wall,
+                "cpu_ms_per_scene": 1e3 * cpu / (2 * args.twin_pairs),
+            }
     with tempfile.TemporaryDirectory() as tmp:
         load0 = os.getloadavg()[0]
         t0 = time.perf_counter()

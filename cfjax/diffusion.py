@@ -25,7 +25,7 @@ Evaluation noise is a pure function of (key, scene id): `scene_noise` folds the 
 so a scene gets the same noise in every run, batch position and device.
 
 Precision: the schedule and every update run in at least float32. A denoiser computing in
-bfloat16 has its prediction cast up before it enters the arithmetic (`_at_least_f32`), and the
+bfloat16 has its prediction cast up before it enters the arithmetic (`at_least_f32`), and the
 samplers carry the sample in at least float32.
 """
 
@@ -42,18 +42,13 @@ from flax import struct
 from jax import lax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from cfjax.models.layers import at_least_f32
 from cfjax.validation import check_arrays
 
 NUM_TRAIN_TIMESTEPS = 1000
 MAX_SAMPLING_STEPS = 16  # the largest N the paper evaluates
 
 EpsFn = Callable[[Array, Array], Array]  # (x, timestep int32 scalar) -> prediction, x's shape
-
-
-def _at_least_f32(x: Array) -> Array:
-    """x in at least float32 (a bfloat16 model output -> float32; float32 / float64 as is)."""
-    x = jnp.asarray(x)
-    return x.astype(jnp.promote_types(x.dtype, jnp.float32))
 
 
 @struct.dataclass
@@ -135,8 +130,8 @@ def predict_x0(
     t: Int[Array, " B"],
 ) -> Float[Array, " B *rest"]:
     """x0_hat = (z_t - sqrt(1 - abar_t) eps_hat) / max(sqrt(abar_t), 1e-12), t per sample."""
-    z_t = _at_least_f32(z_t)
-    eps_hat = _at_least_f32(eps_hat).astype(z_t.dtype)
+    z_t = at_least_f32(z_t)
+    eps_hat = at_least_f32(eps_hat).astype(z_t.dtype)
     abar = _per_sample(_abar(schedule, t).astype(z_t.dtype), z_t)
     return (z_t - jnp.sqrt(1.0 - abar) * eps_hat) / jnp.maximum(jnp.sqrt(abar), 1e-12)
 
@@ -149,8 +144,8 @@ def eps_from_x0(
 ) -> Float[Array, " B *rest"]:
     """eps_hat = (z_t - sqrt(abar_t) x0_hat) / max(sqrt(1 - abar_t), 1e-12): the noise a
     sample-predicting model implies, so DDIM serves both parameterisations (t per sample)."""
-    z_t = _at_least_f32(z_t)
-    x0_hat = _at_least_f32(x0_hat).astype(z_t.dtype)
+    z_t = at_least_f32(z_t)
+    x0_hat = at_least_f32(x0_hat).astype(z_t.dtype)
     abar = _per_sample(_abar(schedule, t).astype(z_t.dtype), z_t)
     return (z_t - jnp.sqrt(abar) * x0_hat) / jnp.maximum(jnp.sqrt(1.0 - abar), 1e-12)
 
@@ -197,8 +192,8 @@ def ddim_step(
 
     Runs in at least float32: a lower-precision x or eps_hat is cast up first.
     """
-    x = _at_least_f32(x)
-    eps_hat = _at_least_f32(eps_hat).astype(x.dtype)
+    x = at_least_f32(x)
+    eps_hat = at_least_f32(eps_hat).astype(x.dtype)
     abar = _abar(schedule, t).astype(x.dtype)
     abar_prev = _abar(schedule, t_prev).astype(x.dtype)
     x0_hat = (x - jnp.sqrt(1.0 - abar) * eps_hat) / jnp.sqrt(abar)
@@ -256,11 +251,11 @@ def ddim_sample(
     T = schedule.num_train_timesteps
     # x_T's dtype / shape at trace time, its values when concrete (a NaN start never recovers).
     check_arrays("ddim_sample", {"x_T": (x_T, Float[Array, "..."])})
-    x_T = _at_least_f32(x_T)
+    x_T = at_least_f32(x_T)
 
     def one_step(x, i, n, ratio):
         t = (n - 1 - i) * ratio
-        eps_hat = _at_least_f32(eps_fn(x, t)).astype(x.dtype)
+        eps_hat = at_least_f32(eps_fn(x, t)).astype(x.dtype)
         x_prev, x0_hat = ddim_step(schedule, x, eps_hat, t, t - ratio)
         return x_prev, (t, x, eps_hat, x0_hat, x_prev)
 
@@ -305,10 +300,10 @@ def flow_matching_sample(
     """
     timesteps = flow_matching_timesteps(num_steps, num_timestep_buckets)
     dt = 1.0 / timesteps.shape[0]
-    x_noise = _at_least_f32(x_noise)
+    x_noise = at_least_f32(x_noise)
 
     def step(x, t):
-        return x + dt * _at_least_f32(velocity_fn(x, t)).astype(x.dtype), None
+        return x + dt * at_least_f32(velocity_fn(x, t)).astype(x.dtype), None
 
     x1, _ = lax.scan(step, x_noise, jnp.asarray(timesteps))
     return x1

@@ -151,15 +151,24 @@ def bev_image(bev: np.ndarray) -> np.ndarray:
     return img
 
 
+def figure(width: float, height: float, rows: int = 1, cols: int = 1):
+    """A `matplotlib.figure.Figure` and its (rows, cols) axes array, made without pyplot.
+
+    pyplot keeps global state (the current figure, the backend): choosing a backend here
+    would switch a notebook's inline backend off, and figures made through pyplot stay
+    alive until closed. A bare `Figure` renders with `savefig` on any machine and is
+    collected like any object; a notebook shows it by evaluating it as a cell's last line.
+    """
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height))
+    return fig, fig.subplots(rows, cols, squeeze=False)
+
+
 def save_scene_png(scene: dict, path: str, bev: np.ndarray | None = None, **kw) -> None:
     """Write a PNG of `draw_scene` (and the BEV raster beside it when given)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     cols = 2 if bev is not None else 1
-    fig, axes = plt.subplots(1, cols, figsize=(4.2 * cols, 4.8), squeeze=False)
+    fig, axes = figure(4.2 * cols, 4.8, 1, cols)
     draw_scene(axes[0, 0], scene, **kw)
     axes[0, 0].legend(loc="lower right", fontsize=6)
     if bev is not None:
@@ -169,7 +178,6 @@ def save_scene_png(scene: dict, path: str, bev: np.ndarray | None = None, **kw) 
         axes[0, 1].set_yticks([])
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 EXAMPLES = {
@@ -236,17 +244,18 @@ def draw_trajectory_family(
 ):
     """Draw trajectories (N, 8, 3) coloured by `values` (N,); returns the ScalarMappable for
     a colorbar (`fig.colorbar(mappable, ax=ax)`)."""
-    import matplotlib.pyplot as plt
+    import matplotlib
+    from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
 
     values = np.asarray(values, np.float64)
     norm = Normalize(
         values.min(), values.max() if values.max() > values.min() else values.min() + 1
     )
-    colours = plt.get_cmap(cmap)(norm(values))
+    colours = matplotlib.colormaps[cmap](norm(values))
     for traj, colour in zip(np.asarray(trajectories), colours):
         _trajectory(ax, traj, colour, lw, ms=2.0, z=9)
-    return plt.cm.ScalarMappable(norm=norm, cmap=cmap)
+    return ScalarMappable(norm=norm, cmap=cmap)
 
 
 def draw_subscore_grid(

@@ -28,9 +28,11 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
+import cfjax
 from cfjax import kinematics as K
 
 jax.config.update("jax_platforms", "cpu")
+cfjax.enable_compilation_cache()  # .cache/jax: a second run compiles nothing
 
 # %% [markdown]
 # ## 1. A fan of proposals from one control family

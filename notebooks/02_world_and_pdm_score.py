@@ -29,12 +29,14 @@ import jax
 import matplotlib.pyplot as plt
 import numpy as np
 
+import cfjax
 from cfjax import viz
 from cfjax.data.loader import PadConfig, pad_scene, to_pdm_scene
 from cfjax.metrics.pdm import pdm_score
 from cfjax.world import SCENE_TYPES, WorldConfig, generate_scenes
 
 jax.config.update("jax_platforms", "cpu")
+cfjax.enable_compilation_cache()  # .cache/jax: a second run compiles nothing
 
 # %% [markdown]
 # ## 1. A few scenes

@@ -53,12 +53,14 @@ import numpy as np
 import optax
 from flax import nnx
 
+import cfjax
 from cfjax import diffusion, viz
 from cfjax.data.loader import PadConfig, pad_scene
 from cfjax.models import chainflow as cf
 from cfjax.world import NUM_CHANNELS, WorldConfig, generate_scenes
 
 jax.config.update("jax_platforms", "cpu")
+cfjax.enable_compilation_cache()  # .cache/jax: a second run compiles nothing
 
 # %% [markdown]
 # ## 1. Data and a small model

@@ -14,10 +14,10 @@
 # %% [markdown]
 # # 04 · Train (or load) a model and plan on test scenes
 #
-# If the `quickstart` run exists (`python -m experiments.train quickstart` writes
+# If the `quickstart` run exists (`cfjax-train quickstart` writes
 # `runs/quickstart`, both stages), this notebook loads its best checkpoint (stage II if there
 # is one, else stage I). Otherwise it trains a tiny model right here, in a temporary
-# folder, with the same code (`cfjax.training.chainflow.train_stages`): stage I only (the Chain
+# folder, with the same code (`cfjax.training.pipeline.train_stages`): stage I only (the Chain
 # and the scorer, with online PDM targets), for a few dozen steps, so that the notebook stays
 # within the test-suite budget. Notebook 03 shows the Flow's refinement on its own.
 #
@@ -27,7 +27,6 @@
 
 # %%
 import dataclasses
-import json
 import os
 import pathlib
 import shutil
@@ -36,59 +35,42 @@ import tempfile
 import jax
 import matplotlib.pyplot as plt
 import numpy as np
-from flax import nnx
 
+import cfjax
 from cfjax import viz
-from cfjax.models import chainflow as cf
-from cfjax.training import chainflow as tc
-from cfjax.training import checkpoints as ck
-from cfjax.training.config import DataConfig, EvalConfig, ModelConfig, RunConfig, TrainConfig
-from experiments.configs import get_config
+from cfjax.experiments.configs import get_config
+from cfjax.training import evaluate as ev
+from cfjax.training import pipeline
 
 jax.config.update("jax_platforms", "cpu")
+cfjax.enable_compilation_cache()  # .cache/jax: a second run of this notebook compiles nothing
 
 # %% [markdown]
 # ## 1. Load the quickstart checkpoint, or train a tiny model
+# `cfjax.load_planner(run_dir)` rebuilds the model from the run's config.json and restores
+# its best checkpoint (stage II if there is one, else stage I): `(graphdef, state, config)`.
 
 # %%
-repo = pathlib.Path(cf.__file__).resolve().parents[2]  # the checkout holding cfjax/
-# `make train` writes runs/main (stages under runs/main/vlm); the quickstart config writes
-# runs/quickstart. Either one's newest stage is used, stage II first.
-runs = [(repo / "runs" / "quickstart", repo / "runs" / "quickstart"),
-        (repo / "runs" / "main", repo / "runs" / "main" / "vlm")]  # fmt: skip
-found, config_root = [], None
-for root, stages in runs:
-    dirs = [stages / s / "checkpoints" for s in ("stage2", "stage1")]
-    found = [d for d in dirs if d.is_dir() and ck.Checkpointer(d).steps()]
-    if found and (root / "config.json").exists():
-        config_root = root
-        break
-
-if found and config_root is not None:
-    saved = json.loads((config_root / "config.json").read_text())
-
-    def from_saved(cls, values):
-        # fields added or dropped since the run was written fall back to their defaults
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in values.items() if k in names})
-
-    parts = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "eval": EvalConfig}
-    config = from_saved(RunConfig, {k: v for k, v in saved.items() if k not in parts})
-    config = dataclasses.replace(config, **{k: from_saved(c, saved[k]) for k, c in parts.items()})
+repo = pathlib.Path(cfjax.__file__).resolve().parents[1]  # the checkout holding cfjax/
+# `make train` writes runs/main (the full model in runs/main/vlm); the quickstart config
+# writes runs/quickstart.
+runs = [repo / "runs" / "quickstart", repo / "runs" / "main" / "vlm"]
+found = None
+for run in runs:
+    try:
+        graphdef, state, config = cfjax.load_planner(run)
+    except Exception as err:  # absent, or written by another version of cfjax
+        print(f"not using {run}: {err}")
+        continue
+    found = run
+    # the data set's path is relative to where the run was launched: the checkout
     config = dataclasses.replace(
         config, data=dataclasses.replace(config.data, path=str(repo / config.data.path))
     )
-    manifest = tc.ensure_dataset(config.data)
-    model_cfg = tc.model_config(config.model, manifest)
-    if found[0].parent.name == "stage1":
-        model_cfg = dataclasses.replace(model_cfg, use_flow=False)
-    abstract = nnx.eval_shape(lambda: cf.ChainFlow(model_cfg, rngs=nnx.Rngs(0)))
-    graphdef, abstract_state = nnx.split(abstract)
-    checkpointer = ck.Checkpointer(found[0])
-    state = checkpointer.restore_params(None, abstract_state)
-    checkpointer.close()
-    print(f"loaded {found[0]} ({'with' if model_cfg.use_flow else 'without'} the Flow)")
-else:
+    print(f"loaded {run} ({'with' if config.model.use_flow else 'without'} the Flow)")
+    break
+
+if found is None:
     folder = pathlib.Path(tempfile.mkdtemp(prefix="cfjax_nb04_"))
     # 30 steps; the test suite sets CFJAX_NOTEBOOK_STEPS to a few (it checks that this runs).
     steps = int(os.environ.get("CFJAX_NOTEBOOK_STEPS", 30))
@@ -103,12 +85,13 @@ else:
                                   base_lr=1e-3, log_every=10, checkpoint_every=1000),
         eval=dataclasses.replace(base.eval, num_scenes=16, batch_size=8),
     )  # fmt: skip
-    manifest = tc.ensure_dataset(config.data)
-    stage_one, _, model_cfg = tc.train_stages(config, folder / "run", manifest, None)
-    graphdef = stage_one.graphdef
-    state = nnx.merge_state(stage_one.params, stage_one.frozen)
+    manifest = pipeline.ensure_dataset(config.data)
+    pipeline.write_config(folder / "run", config, manifest)  # what load_planner reads
+    stage_one, _, _ = pipeline.train_stages(config, folder / "run", manifest, None)
     val = {k: round(v, 3) for k, v in stage_one.metrics.items() if k != "val_num_scenes"}
     print("trained stage I for", stage_one.step, "steps; validation:", val)
+    # the same as the trained stage_one.params / .frozen, read back from the checkpoint
+    graphdef, state, config = cfjax.load_planner(folder / "run")
 
 # %% [markdown]
 # ## 2. Plan on test scenes
@@ -116,9 +99,8 @@ else:
 # scorer, argmax) on test batches and scores each chosen trajectory with the PDM score.
 
 # %%
-summary, examples = tc.evaluate_model(
-    config, graphdef, state, num_scenes=16, keep_examples=8, desc="plan"
-)
+result = ev.evaluate_model(config, graphdef, state, num_scenes=16, keep_examples=8, desc="plan")
+summary, examples = result.summary, result.examples
 print(" ".join(f"{k} {v:.3f}" for k, v in summary.items() if k != "num_scenes"),
       f"over {summary['num_scenes']} test scenes")  # fmt: skip
 
@@ -145,7 +127,7 @@ plt.show()
 # constant-velocity baseline (keep speed and heading for 4 s).
 
 # %%
-baseline = tc.evaluate_constant_velocity(config, 16)
+baseline = ev.evaluate_constant_velocity(config, 16).summary
 names = ("nc", "dac", "ttc", "ep", "comfort", "pdms")
 x = np.arange(len(names))
 fig, ax = plt.subplots(figsize=(7, 3))
@@ -162,5 +144,5 @@ plt.show()
 # The temporary run folder (data set and checkpoints of the tiny model) is removed at the end.
 
 # %%
-if not found:
+if found is None:
     shutil.rmtree(folder, ignore_errors=True)

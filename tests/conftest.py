@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import pathlib
+import shutil
+import tempfile
 
 import numpy as np
 import pytest
@@ -47,6 +49,24 @@ def x64():
 # so that worker processes (real-model workers, notebook kernels, CLI runs) inherit it; the
 # fixture also holds this process to it even if a plugin imported JAX first.
 os.environ.setdefault("JAX_NUMPY_RANK_PROMOTION", "raise")
+
+
+# One persistent XLA compilation cache for the whole session, in a temporary folder: the
+# xdist workers and every process they start (CLI runs, training workers, notebook kernels)
+# inherit the variable, so a program one process compiled (same program, shapes and XLA
+# flags) is loaded by the next instead of compiled again. Set here, at import, so that it
+# is in the environment before any JAX is imported and before xdist starts its workers; the
+# process that made the folder removes it at the end. An explicit JAX_COMPILATION_CACHE_DIR
+# is kept (and not removed).
+_SESSION_CACHE = None
+if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+    _SESSION_CACHE = tempfile.mkdtemp(prefix="cfjax-test-xla-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _SESSION_CACHE
+
+
+def pytest_unconfigure(config):
+    if _SESSION_CACHE is not None:
+        shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(autouse=True)

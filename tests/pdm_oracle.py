@@ -1,6 +1,6 @@
 """A slow, readable NAVSIM v1.1 PDM score in numpy + shapely, one candidate at a time.
 
-Written from the fixture README (sections 4 and 5) without looking at the JAX code's
+Written from NAVSIM v1.1's documented behaviour without looking at the JAX code's
 structure: explicit Python loops over time steps and agents, shapely predicates for all
 geometry (as NAVSIM itself does), scipy's `savgol_filter` called directly for comfort,
 `np.linalg.pinv` for the profile fits. Used by the tests as an independent reference on
@@ -351,7 +351,7 @@ def fixture_scenes(d: dict) -> dict:
 
 
 def navsim_times_us(t0_us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """NAVSIM's knot / query times [us] (README 4.1).
+    """NAVSIM's knot / query times [us]: through float seconds with int() truncation.
 
     Knot 0 is the current state's own timestamp; knot k > 0 is int((t0_s + 0.5 k) 1e6) and
     query j is int((t0_s + 0.1 j) 1e6) clipped to the knot range, with t0_s = t0_us 1e-6.

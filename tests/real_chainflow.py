@@ -2,7 +2,7 @@
 tests (test_real_multidevice.py, test_real_training.py), which run the real model.
 
 Everything goes through the library: the synthetic world (`cfjax.world.generate`), the grain
-loader, `cfjax.training.chainflow._stage_spec` (the real objectives with online PDM targets,
+loader, `cfjax.training.pipeline._stage_spec` (the real objectives with online PDM targets,
 the real trainable filter, data and validation) and `loop.run_stage`. Only the sizes are tiny:
 
 - data: 16 train and 4 test scenes, 16 x 16 BEV rasters (8 channels), VLM width 8;
@@ -20,14 +20,15 @@ import pathlib
 
 import numpy as np
 
+from cfjax.experiments.configs import tiny_model
 from cfjax.models import chainflow as cf
-from cfjax.training import chainflow as C
 from cfjax.training import loop
-from cfjax.training.config import DataConfig, EvalConfig, ModelConfig, RunConfig, TrainConfig
+from cfjax.training import pipeline as C
+from cfjax.training.config import DataConfig, EvalConfig, RunConfig, TrainConfig, for_dataset
 
 BEV_SIZE, VLM_DIM, TRAIN_SCENES, TEST_SCENES = 16, 8, 16, 4
 BATCH = 8  # one sample per device on the (data 4, fsdp 2) mesh
-MODEL = ModelConfig(preset="tiny", lora_rank=2)
+MODEL = tiny_model()
 
 
 def make_dataset(folder: pathlib.Path) -> dict:
@@ -58,7 +59,7 @@ def data_config(folder: pathlib.Path) -> DataConfig:
 
 def run_config(data: pathlib.Path, workdir: pathlib.Path, stage1: int, stage2: int) -> RunConfig:
     """A RunConfig for the tiny world: batch 8, checkpoints every 2 steps, online PDM targets,
-    validation on the 4 test scenes."""
+    validation on the 4 test scenes, 2 DDIM steps."""
     return RunConfig(
         name="tiny",
         workdir=str(workdir),
@@ -74,14 +75,14 @@ def run_config(data: pathlib.Path, workdir: pathlib.Path, stage1: int, stage2: i
             keep_checkpoints=2,
             online_pdm_targets=True,
         ),  # fmt: skip
-        eval=EvalConfig(num_scenes=TEST_SCENES, ddim_steps=2, batch_size=4, num_pictures=0),
+        eval=EvalConfig(num_scenes=TEST_SCENES, batch_size=4, num_pictures=0),
     )
 
 
 def model_config(manifest: dict, use_flow: bool) -> cf.ChainFlowConfig:
     """The tiniest ChainFlow that still has every part (see the module docstring): the
-    library's "tiny" preset, which the `debug` config and the CLI tests use too."""
-    cfg = C.model_config(MODEL, manifest)
+    `tiny_model` preset, which the `debug` config and the CLI tests use too."""
+    cfg = for_dataset(MODEL, manifest)
     return cfg if use_flow else dataclasses.replace(cfg, use_flow=False)
 
 
@@ -99,7 +100,7 @@ def stage_spec(
 
 
 def train_both_stages(config: RunConfig, manifest: dict, run_dir: pathlib.Path, mesh=None):
-    """Stage I then stage II from stage I, as `chainflow.train_stages` chains them; only
+    """Stage I then stage II from stage I, as `pipeline.train_stages` chains them; only
     stage II validates (one `plan` compilation)."""
     spec1 = stage_spec(config, manifest, 1, validate=False)
     one = loop.run_stage(spec1, run_dir / "stage1", mesh=mesh)
@@ -165,18 +166,22 @@ def leaf_paths(state) -> list[str]:
 
 
 def shift_invariant(path: str, size: int) -> slice | None:
-    """The key part of a fused attention in-projection bias (rows D:2D of a (3 D,) qkv bias).
+    """The query and key parts of a fused attention in-projection bias (entries 0:2D of a
+    (3 D,) qkv bias, along the last axis).
 
     Softmax is invariant to adding one constant to every logit of a query, so the loss does
     not depend on the key bias: its gradient is 0 in exact arithmetic and rounding noise in
-    float32. AdamW divides the gradient by its own running RMS, so that noise moves the
-    parameter by up to one learning rate per step in a direction set by rounding alone: two
-    correct runs that reduce in a different order agree on it only to ~ the sum of the
-    learning rates (measured: up to 1.0e-4 after 2 steps of lr <= 7.1e-4, where every other
-    parameter agrees to ~5e-7).
+    float32. The query bias b_q moves logit j by b_q . k_j, so its gradient is
+    sum_j g_j (k_j - mean k): near 0 where a layer's keys are nearly equal, as the tiny
+    scorer's candidates are after a few steps. AdamW divides the gradient by its own running
+    RMS, so that noise moves the parameter by up to one learning rate per step in a
+    direction set by rounding alone: two correct runs that reduce in a different order agree
+    on these entries only to ~ the sum of the learning rates (measured: key biases up to
+    1.0e-4 after 2 steps of lr <= 7.1e-4; the scorer's query bias 6.5e-5 once its layers were
+    stacked and scanned; every other parameter agrees to ~5e-7).
     """
     if ("in_proj" in path or "qkv" in path) and "bias" in path and size % 3 == 0:
-        return slice(size // 3, 2 * size // 3)
+        return slice(0, 2 * size // 3)
     return None
 
 
@@ -184,16 +189,17 @@ def assert_params_close(
     got: list[np.ndarray], want: list[np.ndarray], paths: list[str], rtol: float,
     atol: float, lr_sum: float,
 ) -> None:  # fmt: skip
-    """Every parameter to (rtol, atol), except key biases (see `shift_invariant`), which
+    """Every parameter to (rtol, atol), except query and key biases (`shift_invariant`), which
     must agree to 2 * lr_sum (each run moves them by at most about lr_sum)."""
     assert len(got) == len(want) == len(paths)
     for g, w, path in zip(got, want, paths):
         g, w = np.array(g, np.float64), np.array(w, np.float64)
         assert g.shape == w.shape, path
-        key = shift_invariant(path, w.shape[-1]) if w.ndim == 1 else None
+        # a bias is (3 D,), or (L, 3 D) for L layers stacked for a scan
+        key = shift_invariant(path, w.shape[-1]) if w.ndim in (1, 2) else None
         if key is not None:
-            assert np.max(np.abs(g[key] - w[key])) <= 2 * lr_sum, path
-            g[key] = w[key]
+            assert np.max(np.abs(g[..., key] - w[..., key])) <= 2 * lr_sum, path
+            g[..., key] = w[..., key]
         np.testing.assert_allclose(g, w, rtol=rtol, atol=atol, err_msg=path)
 
 

@@ -25,7 +25,6 @@ from cfjax.training import config as tcfg
 from cfjax.training import objectives as obj
 from cfjax.training import sharding as shd
 from cfjax.training import state as st
-from cfjax.training.chainflow import model_config
 
 BATCH, VLM_LEN, VLM_DIM, BEV_CHANNELS, BEV_SIZE = 2, 5, 16, 3, 16
 
@@ -101,30 +100,28 @@ def test_dtype_is_validated_and_propagated():
         tiny_config("float16")
     with pytest.raises(ValueError, match="FlowConfig.dtype"):
         FlowConfig(dtype="bf16")
-    with pytest.raises(ValueError, match="--model.compute-dtype.*'half'"):
-        tcfg.ModelConfig(compute_dtype="half")
-    assert tcfg.COMPUTE_DTYPES == layers.COMPUTE_DTYPES
     cfg = dataclasses.replace(tiny_config(), dtype="bfloat16")
     parts = (cfg.encoder, cfg.chain, cfg.flow, cfg.scorer)
     assert [p.dtype for p in parts] == ["bfloat16"] * 4
     back = dataclasses.replace(cfg, dtype="float32")
     assert [p.dtype for p in (back.encoder, back.chain, back.flow, back.scorer)] == ["float32"] * 4
     assert back == tiny_config()
-    # The launcher's ModelConfig field reaches the model config.
+    # The launcher's model dtype survives filling the model from a data set's manifest.
     manifest = {"world": {"bev": {"size": 64}, "vlm_dim": 64}, "bev_channels": ["c"] * 5}
     for name in layers.COMPUTE_DTYPES:
-        m = model_config(tcfg.ModelConfig(compute_dtype=name), manifest)
+        model = dataclasses.replace(cf.ChainFlowConfig.small(bev_channels=8), dtype=name)
+        m = tcfg.for_dataset(model, manifest)
         assert m.dtype == m.encoder.dtype == m.flow.dtype == name
 
 
 def test_cli_flag():
-    from experiments import train as launcher
+    from cfjax.experiments import train as launcher
 
-    config, _, _ = launcher.parse(["quickstart", "--model.compute-dtype", "bfloat16"])
-    assert config.model.compute_dtype == "bfloat16"
-    assert launcher.parse(["quickstart"])[0].model.compute_dtype == "float32"
+    config = launcher.parse(["quickstart", "--model.dtype", "bfloat16"])
+    assert config.model.dtype == config.model.flow.dtype == "bfloat16"
+    assert launcher.parse(["quickstart"]).model.dtype == "float32"
     with pytest.raises(SystemExit):
-        launcher.parse(["quickstart", "--model.compute-dtype", "float16"])
+        launcher.parse(["quickstart", "--model.dtype", "float16"])
 
 
 # ----------------------------------------------------------------------------- dtypes
@@ -140,12 +137,12 @@ def test_params_float32_activations_bfloat16(models):
 
     def pieces(model, batch):
         scene, ego = model.encode(batch)
-        ar = model.chain.ar_decoders[0](model.chain(ego, scene).mode_tokens, scene)
+        ar = layers.layer_at(model.chain.ar_decoders, 0)(model.chain(ego, scene).mode_tokens, scene)
         context = model.context(batch, scene)
         noise = jnp.zeros(ar.poses.shape, jnp.float32)
         t = jnp.full((BATCH,), 500, jnp.int32)
         eps = model.flow.denoise(noise, t, batch["ego_status"], context, ar.poses)
-        block = model.flow.blocks[0]
+        block = layers.layer_at(model.flow.blocks, 0)
         mod = block.modulation(jnp.zeros((32,), jnp.float32))
         keys, values = block.cross_attn.project_kv(jnp.zeros((VLM_LEN, 32), jnp.float32))
         x = block(jnp.zeros((8, 32), jnp.bfloat16), mod, keys, values, None, 8)

@@ -14,7 +14,7 @@ from cfjax.kinematics import rollout_bicycle_chain, rollout_unicycle
 from cfjax.models import torch_convert as tc
 from cfjax.models.chain import ARDecoder, Chain, ChainConfig, initial_speed
 from cfjax.models.encoder import EgoEncoder
-from cfjax.models.layers import count_params
+from cfjax.models.layers import count_params, layer_at
 from cfjax.models.losses import trajectory_loss
 
 SMALL = ChainConfig(
@@ -202,7 +202,7 @@ def test_scene_mask_equals_dropping_the_padded_tokens(small_chain):
 def test_control_head_small_init(small_chain):
     """Xavier gain 0.01 on the last layer: at init the rollout is nearly constant-speed
     straight driving at v0."""
-    decoder = small_chain.ar_decoders[0]
+    decoder = layer_at(small_chain.ar_decoders, 0)
     kernel = np.asarray(decoder.delta_head.fc2.kernel[...])
     bound = SMALL.control_init_gain * np.sqrt(6.0 / (SMALL.d_model + 2))  # Xavier uniform
     assert np.abs(kernel).max() <= bound
@@ -215,7 +215,7 @@ def test_control_head_small_init(small_chain):
 
 
 def test_dropout_is_keyed_and_off_without_key(small_chain):
-    decoder = small_chain.ar_decoders[0]
+    decoder = layer_at(small_chain.ar_decoders, 0)
     assert SMALL.dropout_rate == 0.1
     ego_token, scene, ego_status = _small_inputs()
     tokens = jnp.broadcast_to(ego_token, (3, SMALL.num_modes, SMALL.d_model))
@@ -244,17 +244,21 @@ def test_gradients_reach_every_parameter(small_chain):
         ".".join(map(str, p)): float(jnp.abs(v[...]).sum()) for p, v in nnx.to_flat_state(grads)
     }
     assert all(n > 0 for n in norms.values()), [k for k, n in norms.items() if n == 0]
-    # The release's prev_weight = 0 keeps only the last stage: AR_0 gets no gradient.
+    # The release's prev_weight = 0 keeps only the last stage: AR_0 (row 0 of the stacked
+    # AR decoders) gets no gradient, every other parameter does.
     for path, v in nnx.to_flat_state(grad_fn(params, 0.0)):
-        zero = float(jnp.abs(v[...]).sum()) == 0.0
-        assert zero == (path[0] == "ar_decoders" and path[1] == 0), path
+        g = np.abs(np.asarray(v[...]))
+        if path[0] == "ar_decoders":
+            assert g[0].sum() == 0.0 and all(g[i].sum() > 0 for i in range(1, len(g))), path
+        else:
+            assert g.sum() > 0, path
 
 
 def test_state_embedding_is_detached(small_chain):
     """The state embedding sees the pose through stop_gradient: the control head influences
     later state embeddings only through the pose, so their gradient wrt it is exactly 0,
     while the poses themselves stay differentiable wrt the control head."""
-    decoder = small_chain.ar_decoders[0]
+    decoder = layer_at(small_chain.ar_decoders, 0)
     ego_token, scene, ego_status = _small_inputs()
     tokens = jnp.broadcast_to(ego_token, (3, SMALL.num_modes, SMALL.d_model))
     graphdef, head, rest = nnx.split(decoder, nnx.PathContains("delta_head"), ...)
@@ -283,7 +287,7 @@ def test_bicycle_kinematics_option(small_chain):
     config = ChainConfig(**{**SMALL.__dict__, "kinematics": "bicycle"})
     decoder = nnx.merge(
         nnx.graphdef(abstract(lambda: ARDecoder(config, rngs=nnx.Rngs(0)))),
-        nnx.state(small_chain.ar_decoders[0]),
+        nnx.state(layer_at(small_chain.ar_decoders, 0)),
     )
     # Scale the small-init control head up so that steering and the clip are exercised.
     kernel = decoder.delta_head.fc2.kernel

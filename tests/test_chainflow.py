@@ -159,12 +159,14 @@ def small_config(**overrides) -> cf.ChainFlowConfig:
 
 def random_model(config: cf.ChainFlowConfig, seed: int) -> cf.ChainFlow:
     """Every parameter random (zero-initialised ones and LoRA's B included), no init compiles;
-    LayerNorm scales near 1."""
+    LayerNorm scales near 1, kernels (..., fan_in, out) with std 1 / sqrt(fan_in), so that the
+    activations stay O(1) and no sigmoid saturates (a saturated scorer head has no gradient)."""
     graphdef, state = nnx.split(nnx.eval_shape(lambda: cf.ChainFlow(config, rngs=nnx.Rngs(0))))
     rng = np.random.default_rng(seed)
     flat = []
     for path, var in nnx.to_flat_state(state):
-        value = 0.2 * rng.standard_normal(var.shape)
+        std = 1.0 / np.sqrt(var.shape[-2]) if path[-1] == "kernel" else 0.2
+        value = std * rng.standard_normal(var.shape)
         value = value + (path[-1] == "scale")
         flat.append((path, var.replace(jnp.asarray(value, var.dtype))))
     return nnx.merge(graphdef, nnx.from_flat_state(flat))
@@ -227,16 +229,19 @@ def test_stage_one_trains_lora_and_heads_only():
 
     grads_train, grads_frozen = jax.jit(jax.grad(loss, argnums=(0, 1)))(trainable, frozen)
     # Only the last AR stage's L1 survives (prev_weight 0), and the refiner works in token
-    # space, so AR decoder 0 is the one trainable part without a gradient (README section 7).
-    zero = [
-        p
-        for p, g in nnx.to_flat_state(grads_train)
-        if float(jnp.abs(g.get_value()).sum()) == 0 and p[:3] != ("chain", "ar_decoders", 0)
-    ]
+    # space, so AR decoder 0 (row 0 of the stacked decoders) is the one trainable part
+    # without a gradient.
+    zero = []
+    for p, g in nnx.to_flat_state(grads_train):
+        g = np.abs(np.asarray(g.get_value()))
+        rows = g[1:] if p[:2] == ("chain", "ar_decoders") else g[None]
+        if p[:2] == ("chain", "ar_decoders") and g[0].sum() != 0:
+            zero.append((p, "AR_0 has a gradient"))
+        zero += [(p, i) for i, row in enumerate(rows) if row.sum() == 0]
     assert zero == [], zero
     # The frozen backbone would get gradients (the filter, not the graph, stops it) ...
     assert all(float(jnp.abs(g.get_value()).sum()) > 0 for _, g in nnx.to_flat_state(grads_frozen)
-               if g.get_value().ndim == 2)  # fmt: skip
+               if g.get_value().ndim >= 2)  # fmt: skip
     # ... and only the trainable set is what the stage-I optimizer sees.
     assert cf.trainable_filter(config, 2) is nnx.Param
     not_pretrained = dataclasses.replace(config, encoder_pretrained=False)

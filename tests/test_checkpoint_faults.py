@@ -59,7 +59,7 @@ def _losses(run: pathlib.Path) -> list[int]:
 
 def _abstract_state():
     spec = _spec()
-    tx, _ = optim.make_optimizer(spec.total_steps, spec.global_batch, spec.base_lr)
+    tx, _ = optim.make_optimizer(spec.total_steps, spec.train.batch_size, spec.train.base_lr)
     _, state, _ = st.init_train_state(spec.make_model, spec.trainable, tx, shd.make_mesh(), 0)
     return state
 
@@ -101,8 +101,8 @@ def test_validate_every_records_metrics_and_retention_keeps_latest_and_best(tmp_
         return {"val_pdms": scores[step]}
 
     run = tmp_path / "run"
-    spec = toy_stage(total_steps=12, checkpoint_every=3, validate=validate)
-    spec = dataclasses.replace(spec, validate_every=4, keep_checkpoints=1)
+    spec = toy_stage(total_steps=12, checkpoint_every=3, validate=validate, eval_every=4,
+                     keep_checkpoints=1)  # fmt: skip
     result = loop.run_stage(spec, run)
     assert seen == [4, 8, 12] and result.metrics == {"val_pdms": 0.4}
     ckpt = ck.Checkpointer(run / "checkpoints")
@@ -116,11 +116,17 @@ def test_validate_every_records_metrics_and_retention_keeps_latest_and_best(tmp_
 
 
 def test_bad_stage_settings_fail_before_training(tmp_path):
-    for field, value in (("checkpoint_every", 0), ("validate_every", -1), ("log_every", 0)):
+    for field, value in (("total_steps", 0), ("prefetch", -1), ("stage", -1)):
         spec = dataclasses.replace(_spec(), **{field: value})
         with pytest.raises(ValueError, match=rf"{field} must be an integer >= \d, got {value}"):
             loop.run_stage(spec, tmp_path / field)
         assert not (tmp_path / field).exists()
+    # The stage's schedule, logging and checkpoint settings are the run's TrainConfig, which
+    # names the flag of a bad one.
+    for field, value in (("checkpoint_every", 0), ("eval_every", -1), ("log_every", 0)):
+        flag = "--train." + field.replace("_", "-")
+        with pytest.raises(ValueError, match=rf"{flag}: got {value}"):
+            dataclasses.replace(_spec().train, **{field: value})
 
 
 # --- 2. Resume: fall back only for unreadable steps, and get past them -------------------------
@@ -168,7 +174,7 @@ def test_changed_model_raises_naming_path_and_shapes(finished, tmp_path):
         _resume(run, make_model=narrow)
     msg = str(err.value)
     assert "float32[256] on disk but the model expects float32[128]" in msg
-    assert "train_state.params['encoder']" in msg and "--overwrite" in msg
+    assert "train_state params/encoder/" in msg and "--overwrite" in msg
     assert ck.Checkpointer(run / "checkpoints").steps() == [2, 4, 6]  # nothing moved
     assert not (run / "unreadable").exists()
 
@@ -195,22 +201,86 @@ def test_layout_mismatch_is_not_swallowed(finished, tmp_path):
     state = _abstract_state()
     other = state.replace(opt_state=(state.opt_state, {"extra": state.step}))
     # HEAD caught its own layout error and fell back through every step.
-    with pytest.raises(ck.CheckpointMismatchError, match="train_state layout differs"):
+    with pytest.raises(ck.CheckpointMismatchError, match="key paths differ") as err:
         ckpt.restore_latest(other)
+    assert "the model has train_state opt_state/0/0/count" in str(err.value)
     assert ckpt.steps() == [2, 4, 6]
+
+
+class _Blocks(nnx.Module):
+    """Two linear blocks, as a list (`blocks/0/kernel`) or stacked (`blocks/kernel`)."""
+
+    def __init__(self, rngs: nnx.Rngs, stacked: bool):
+        if stacked:
+            self.blocks = nnx.Linear(4, 4, rngs=rngs)
+            self.blocks.kernel = nnx.Param(jax.numpy.zeros((2, 4, 4)))
+            self.blocks.bias = nnx.Param(jax.numpy.zeros((2, 4)))
+        else:
+            self.blocks = nnx.List([nnx.Linear(4, 4, rngs=rngs) for _ in range(2)])
+
+
+def _blocks_state(stacked: bool) -> st.TrainState:
+    tx, _ = optim.make_optimizer(4, 16, 1e-3)
+    make = lambda rngs: _Blocks(rngs, stacked)  # noqa: E731
+    return st.init_train_state(make, nnx.Param, tx, shd.make_mesh(), 0)[1]
+
+
+def test_stacked_layers_mismatch_names_the_first_key_path_and_says_retrain(tmp_path):
+    ckpt = ck.Checkpointer(tmp_path / "ckpt")
+    ckpt.save(1, _blocks_state(stacked=False), {}, {})
+    ckpt.wait_until_finished()
+    with pytest.raises(ck.CheckpointMismatchError) as err:
+        ckpt.restore_latest(_blocks_state(stacked=True))
+    msg = str(err.value)
+    assert "the model has train_state params/blocks/bias (float32[2, 4])" in msg
+    assert "the checkpoint has train_state params/blocks/0/bias (float32[4])" in msg
+    assert "retrain" in msg and "cfjax version that wrote it" in msg
+    # Nor is the inference restore fooled: it names the path of the model's state.
+    stacked = nnx.state(nnx.eval_shape(lambda: _Blocks(nnx.Rngs(0), stacked=True)))
+    with pytest.raises(ck.CheckpointMismatchError, match="the model has blocks/bias"):
+        ckpt.restore_params(1, stacked)
+    ckpt.close()
+
+
+def test_flat_layout_of_older_versions_is_refused_by_name(tmp_path):
+    state = _abstract_state()
+    # What cfjax wrote before named trees: {leaf_00000: array, ...} beside JSON items.
+    flat = {f"leaf_{i:05d}": x for i, x in enumerate(jax.tree.leaves(state))}
+    old = ocp.CheckpointManager(tmp_path / "ckpt", item_names=("train_state", "data", "config"))
+    json_items = {k: ocp.args.JsonSave({}) for k in ("data", "config")}
+    old.save(3, args=ocp.args.Composite(train_state=ocp.args.StandardSave(flat), **json_items))
+    old.wait_until_finished()
+    old.close()
+    with pytest.raises(ck.CheckpointMismatchError, match="older cfjax .*leaf_NNNNN.*retrain"):
+        ck.Checkpointer(tmp_path / "ckpt").restore_latest(state)
+
+
+def test_checkpoint_stores_named_trees_and_the_weights_once(finished):
+    ckpt = ck.Checkpointer(finished / "checkpoints")
+    step = finished / "checkpoints" / "6"
+    assert sorted(p.name for p in step.iterdir() if p.is_dir()) == [
+        "checksums", "config", "data", "train_state"
+    ]  # fmt: skip
+    tree = ckpt.manager.item_metadata(6)["train_state"].tree
+    assert sorted(tree) == ["opt_state", "params", "step"]  # the toy has no frozen part
+    assert tree["params"]["encoder"]["kernel"].shape == (8, 256)
+    assert tree["opt_state"]["0"]["mu"]["encoder"]["kernel"].shape == (8, 256)
+    # Every array once: as many as the train state has leaves.
+    assert len(ck._flat(tree)) == len(jax.tree.leaves(_abstract_state()))
+    sums = json.loads((step / "checksums" / "metadata").read_text())["train_state"]
+    assert "params/head/lora/lora_a" in sums
 
 
 # --- 7. A flipped byte is caught by the content checksum ---------------------------------------
 
 
 def _raw_restore(run: pathlib.Path, step: int, abstract) -> list[np.ndarray]:
-    """The train state as orbax reads it, without cfjax's checks."""
+    """The train state's leaves as orbax reads them, without cfjax's checks."""
     ckpt = ck.Checkpointer(run / "checkpoints")
-    flat, _ = ck._flatten(ck._abstract_like(abstract))
-    out = ckpt.manager.restore(
-        step, args=ocp.args.Composite(train_state=ocp.args.StandardRestore(flat))
-    )
-    return [np.asarray(out["train_state"][k]) for k in sorted(out["train_state"])]
+    named = ck.to_named(jax.tree.map(ck._target, abstract))
+    args = ocp.args.PyTreeRestore(named, ocp.checkpoint_utils.construct_restore_args(named))
+    out = ckpt.manager.restore(step, args=ocp.args.Composite(train_state=args))
+    return [np.asarray(x) for x in jax.tree.leaves(out["train_state"])]
 
 
 def test_flipped_byte_falls_back_with_a_warning(finished, tmp_path):
@@ -299,11 +369,13 @@ def test_nan_update_is_not_saved_and_message_names_leaf_and_newest_step(tmp_path
     run = tmp_path / "run"
     spec = toy_stage(total_steps=6, checkpoint_every=1, nan_grad_step=3)
     # Step 3 has a finite loss but NaN gradients: HEAD saved an all-NaN checkpoint 3 and
-    # stopped at step 4 saying the last checkpoint was good.
-    with pytest.raises(st.NonFiniteStateError) as err:
+    # stopped at step 4 saying the last checkpoint was good. The device-side watch of every
+    # metric (read before each save) sees the NaN gradient norm; the state's own check
+    # (`NonFiniteStateError`, test below) is the second line.
+    with pytest.raises(st.NonFiniteLossError) as err:
         loop.run_stage(spec, run)
     msg = str(err.value)
-    assert "at step 3 (first: .opt_state" in msg or "at step 3 (first: .params" in msg
+    assert "at step 3: grad_norm=nan" in msg
     assert "newest checkpoint on disk is step 2" in msg
     assert ck.Checkpointer(run / "checkpoints").steps() == [1, 2]
 
@@ -315,9 +387,8 @@ def test_non_finite_optimiser_state_alone_is_caught(tmp_path):
     leaves[last] = leaves[last] * np.nan  # the last AdamW moment
     bad = state.replace(opt_state=jax.tree.unflatten(treedef, leaves))
     ckpt = ck.Checkpointer(tmp_path / "ckpt")
-    params = nnx.merge_state(bad.params, bad.frozen)
-    with pytest.raises(st.NonFiniteStateError, match=r"step 1 \(first: \.opt_state.*no checkpoint"):
-        ckpt.save(1, bad, params, {}, {})
+    with pytest.raises(st.NonFiniteStateError, match=r"step 1 \(first: opt_state/.*no checkpoint"):
+        ckpt.save(1, bad, {}, {})
     assert ckpt.steps() == []
 
 
@@ -350,9 +421,8 @@ def test_disk_full_gives_one_line_and_keeps_previous_steps(tmp_path, monkeypatch
     from orbax.checkpoint._src.handlers import json_checkpoint_handler as jh
 
     state = _abstract_state()
-    params = nnx.merge_state(state.params, state.frozen)
     ckpt = ck.Checkpointer(tmp_path / "ckpt")
-    ckpt.save(1, state, params, {"position": 1}, {})
+    ckpt.save(1, state, {"position": 1}, {})
     write = jh.JsonCheckpointHandler._save_fn
 
     async def full(self, x, directory):
@@ -361,15 +431,17 @@ def test_disk_full_gives_one_line_and_keeps_previous_steps(tmp_path, monkeypatch
         return await write(self, x, directory)
 
     monkeypatch.setattr(jh.JsonCheckpointHandler, "_save_fn", full)
+    # The save is asynchronous: the writer thread's error is reported at the wait.
     with pytest.raises(ck.CheckpointWriteError) as err:
-        ckpt.save(2, state, params, {"position": 2}, {})
+        ckpt.save(2, state, {"position": 2}, {})
+        ckpt.wait_until_finished()
     msg = str(err.value)
     assert "\n" not in msg and "no space left on device" in msg
     assert str(tmp_path / "ckpt") in msg and " free)" in msg and "step 1" in msg
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["1"]
     # Once there is space again the same checkpointer saves step 2.
     monkeypatch.setattr(jh.JsonCheckpointHandler, "_save_fn", write)
-    ckpt.save(2, state, params, {"position": 2}, {})
+    ckpt.save(2, state, {"position": 2}, {})
     assert ckpt.steps() == [1, 2]
     assert ckpt.restore_latest(state).data_state == {"position": 2}
 
@@ -387,6 +459,16 @@ def test_restore_params_uses_best_and_verifies(finished, tmp_path):
     got = [np.asarray(x) for x in jax.tree.leaves(params)]
     assert all(any(np.array_equal(g, w) for w in step4) for g in got)
     assert not all(any(np.array_equal(g, w) for w in step6) for g in got)
+    assert jax.tree.structure(params) == jax.tree.structure(abstract)
+    ckpt.close()
+    # The one-call form for a stage folder: the same state, and the step it came from.
+    state, step = ck.restore_params(run, abstract_state=abstract)
+    assert step == 4
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state), got))
+    assert ck.restore_params(run, 6, abstract_state=abstract)[1] == 6
+    with pytest.raises(FileNotFoundError, match="no checkpoints/ folder"):
+        ck.restore_params(tmp_path / "nothing", abstract_state=abstract)
+    ckpt = ck.Checkpointer(run / "checkpoints")
     narrow = nnx.state(nnx.eval_shape(lambda: Toy(nnx.Rngs(0), width=128)))
     with pytest.raises(ck.CheckpointMismatchError, match="float32"):
         ckpt.restore_params(None, narrow)
@@ -450,7 +532,7 @@ def _two_process_worker(port: int, root: pathlib.Path, pid: int) -> None:
     # read error, also a fallback), and which leaves land in which data file depends on the
     # writers' timing, so try positions until one decodes to wrong values, which only the
     # checksum can catch.
-    tx, _ = optim.make_optimizer(spec.total_steps, spec.global_batch, spec.base_lr)
+    tx, _ = optim.make_optimizer(spec.total_steps, spec.train.batch_size, spec.train.base_lr)
     _, abstract, _ = st.init_train_state(
         spec.make_model, spec.trainable, tx, shd.make_mesh(2), spec.seed
     )

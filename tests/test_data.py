@@ -24,6 +24,7 @@ from cfjax.data import (
     write_shard,
 )
 from cfjax.data import shards as shards_mod
+from cfjax.data.schema import SCHEMA_VERSION
 from cfjax.world import CHANNELS, WorldConfig, generate_scenes
 from cfjax.world.generate import GenerateArgs, generate_dataset
 
@@ -44,7 +45,7 @@ def write_set(root, split, parts, seed=0, world=None):
         write_shard(os.path.join(d, f"shard_{k:05d}.cfs"), part, meta)
         files[f"shard_{k:05d}.cfs"] = len(part)
     entry = {"scenes": sum(files.values()), "shards": len(files), "files": files}
-    manifest = {"schema_version": 1, "seed": seed, "world": world,
+    manifest = {"schema_version": SCHEMA_VERSION, "seed": seed, "world": world,
                 "bev_channels": list(CHANNELS), "splits": {split: entry}}  # fmt: skip
     with open(os.path.join(root, "manifest.json"), "w") as fh:
         json.dump(manifest, fh)
@@ -195,6 +196,25 @@ def test_wrong_schema_version(tmp_path, records, monkeypatch):
         SceneSource(path)
 
 
+def test_a_version_1_data_set_says_regenerate(tmp_path, records, monkeypatch):
+    """Schema v2 added the semantic-fact fields: a v1 set (manifest and shards) is refused
+    with an error that says to regenerate it."""
+    assert SCHEMA_VERSION == 2
+    monkeypatch.setattr(shards_mod, "SCHEMA_VERSION", 1)
+    root = str(tmp_path / "old")
+    d = write_set(root, "test", [records[:2]])
+    monkeypatch.undo()
+    man = json.load(open(os.path.join(root, "manifest.json")))
+    man["schema_version"] = 1
+    json.dump(man, open(os.path.join(root, "manifest.json"), "w"))
+    with pytest.raises(SchemaVersionError, match=r"schema v1, this cfjax reads v2; regenerate"):
+        SceneSource(d)
+    with pytest.raises(SchemaVersionError, match=r"shard has schema v1.*regenerate the data set"):
+        ShardReader(os.path.join(d, "shard_00000.cfs"))
+    for name in ("expert_blind", "twin_id", "twin_fact", "hazard", "stop_distance"):
+        assert name in records[0]
+
+
 def test_non_finite_value(tmp_path, records):
     rec = dict(records[2])
     box = rec["agent_box"].copy()
@@ -216,7 +236,7 @@ def test_header_tamper_detected(tmp_path, records):
         fh.seek(8)
         n, _ = struct.unpack("<QI", fh.read(12))
         head = json.loads(fh.read(n))
-    assert head["schema_version"] == 1 and head["num_records"] == 1
+    assert head["schema_version"] == SCHEMA_VERSION and head["num_records"] == 1
     with open(path, "r+b") as fh:
         fh.seek(20 + 5)
         fh.write(b"#")

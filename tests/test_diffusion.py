@@ -14,7 +14,8 @@ from fixture_config import meta_config
 from flax import nnx
 
 from cfjax import diffusion
-from cfjax.models.flow import FlowConfig, flow_from_state_dict
+from cfjax.models.flow import FlowConfig
+from cfjax.models.torch_convert import load_flow
 
 SCHEDULE = diffusion.scaled_linear_schedule()
 
@@ -163,7 +164,7 @@ def _official_flow(name):
     z = load_fixture(f"chainflow_official/{name}")
     cfg = FlowConfig.from_official(json.loads(str(z["meta/config_json"])))
     params = {k.removeprefix("param/"): v for k, v in z.items() if k.startswith("param/")}
-    return z, flow_from_state_dict(params, cfg)
+    return z, load_flow(params, cfg)
 
 
 @pytest.mark.parametrize("name", ["dit_decoder.npz", "dit_decoder_ext.npz"])

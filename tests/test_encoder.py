@@ -184,10 +184,11 @@ def test_dinov2_loader_layouts():
     got = backbone.patch_embed(backbone.patchify(images))
     np.testing.assert_allclose(got, conv, rtol=1e-4, atol=1e-4)
     np.testing.assert_array_equal(backbone.pos_embed[...], sd["pos_embed"])
+    # torch's blocks.i are row i of the stacked (depth, ...) block parameters
     np.testing.assert_array_equal(
-        backbone.blocks[1].attn.qkv.kernel[...], sd["blocks.1.attn.qkv.weight"].T
+        backbone.blocks.attn.qkv.kernel[...][1], sd["blocks.1.attn.qkv.weight"].T
     )
-    np.testing.assert_array_equal(backbone.blocks[0].ls2[...], sd["blocks.0.ls2.gamma"])
+    np.testing.assert_array_equal(backbone.blocks.ls2[...][0], sd["blocks.0.ls2.gamma"])
     # A checkpoint trained on a larger grid is resized to this one.
     big = _dinov2_state_dict(config, grid_side=4)
     tc.load_dinov2(backbone, big)

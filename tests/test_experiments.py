@@ -1,5 +1,5 @@
-"""Configs, the launcher's command line, the checks before step 1, and one tiny end-to-end
-run of both stages."""
+"""Configs, the launcher's command line, the checks before step 1, the paired statistics of
+eval tables. (The end-to-end CLI run of both stages is in test_real_training.py.)"""
 
 from __future__ import annotations
 
@@ -12,15 +12,20 @@ import pathlib
 import re
 import shutil
 
+import numpy as np
 import pytest
 import real_chainflow as R
 
-from cfjax.training import chainflow as C
+from cfjax.experiments import configs, launch
+from cfjax.experiments import train as launcher
+from cfjax.models.chainflow import ChainFlowConfig
 from cfjax.training import checkpoints as ck
 from cfjax.training import config as cfg_mod
-from cfjax.training.config import DataConfig, EvalConfig, ModelConfig, RunConfig, TrainConfig
-from experiments import configs, launch
-from experiments import train as launcher
+from cfjax.training import evaluate as ev
+from cfjax.training import pipeline as C
+from cfjax.training.config import DataConfig, EvalConfig, RunConfig, TrainConfig
+
+MANIFEST = {"world": {"bev": {"size": 64}, "vlm_dim": 48}, "bev_channels": list("abcdefgh")}
 
 
 def test_registry_names_and_typo_suggestion():
@@ -34,31 +39,62 @@ def test_registry_names_and_typo_suggestion():
         configs.get_config("table4_block8")
 
 
-def test_every_config_builds_a_valid_model_config():
-    manifest = {"world": {"bev": {"size": 64}, "vlm_dim": 64}, "bev_channels": list("abcdefgh")}
+def test_every_config_is_a_whole_model_filled_from_the_data_set():
+    manifest = dict(MANIFEST, bev_channels=list("abcde"))
     for name, cfg in configs.REGISTRY.items():
-        mcfg = C.model_config(cfg.model, manifest)
-        assert mcfg.use_flow == cfg.model.use_flow, name
-        if cfg.model.dit_blocks is not None:
-            assert mcfg.flow.num_blocks == cfg.model.dit_blocks
-        if cfg.model.flow_context == "bev":
-            assert mcfg.flow.vlm_dim == mcfg.encoder.d_model
-    paper = C.model_config(configs.get_config("paper").model, manifest)
+        assert isinstance(cfg.model, ChainFlowConfig), name
+        m = cfg_mod.for_dataset(cfg.model, manifest)
+        assert (m.encoder.image_size, m.encoder.in_channels) == ((64, 64), 5), name
+        assert m.scorer.vlm_dim == 48, name
+        want = m.encoder.d_model if cfg.model.flow_context == "bev" else 48
+        assert m.flow.vlm_dim == want, name
+        # nothing else changes
+        assert cfg_mod.determining_fields(dataclasses.replace(cfg, model=m)) == (
+            cfg_mod.determining_fields(cfg)
+        ), name
+    paper = configs.get_config("paper").model
     assert (paper.chain.num_modes, paper.flow.num_blocks, paper.encoder.d_model) == (64, 12, 256)
+    assert configs.get_config("table4_blocks8").model.flow.num_blocks == 8
+    assert configs.get_config("table4_trajectory").model.flow.space == "trajectory"
+    assert not configs.get_config("table3_chain_only").model.use_flow
+    assert configs.get_config("table5_ddim12").model.ddim_steps == 12
+    # the quickstart model as the main job has trained it
+    q = configs.get_config("quickstart").model
+    assert (q.encoder.lora_rank, q.flow.prediction, q.encoder.d_model) == (8, "sample", 64)
+    with pytest.raises(C.DataSetError, match=r"BEV size 60 .* patch size 8.*--model\.encoder"):
+        cfg_mod.for_dataset(q, dict(MANIFEST, world={"bev": {"size": 60}, "vlm_dim": 8}))
 
 
-def test_cli_overrides_and_flags():
-    cfg, resume, overwrite = launcher.parse(
-        ["table5_ddim12", "--train.stage1-steps", "7", "--model.dit-blocks", "8", "--resume"]
-    )
-    assert (cfg.train.stage1_steps, cfg.model.dit_blocks, cfg.eval.ddim_steps) == (7, 8, 12)
-    assert resume and not overwrite
-    launch_ = launcher.parse_launch(["quickstart", "--resume", "--allow-config-change"])
-    assert launch_.resume and launch_.allow_config_change and not launch_.overwrite
-    with pytest.raises(SystemExit):
-        launcher.parse(["no_such_config"])
-    with pytest.raises(SystemExit):
+def test_config_json_round_trip():
+    for name, cfg in configs.REGISTRY.items():
+        stored = json.loads(json.dumps(dataclasses.asdict(cfg)))
+        assert cfg_mod.config_from_dict(stored) == cfg, name
+    # a field an older version wrote is dropped, a missing one keeps its default
+    stored = dataclasses.asdict(configs.get_config("debug"))
+    stored["train"]["retired_field"] = 1
+    del stored["eval"]["num_pictures"]
+    back = cfg_mod.config_from_dict(stored)
+    assert back.eval.num_pictures == EvalConfig().num_pictures
+
+
+def test_cli_overrides_and_flags(capsys):
+    cfg = launcher.parse(
+        ["table5_ddim12", "--train.stage1-steps", "7", "--model.flow.num-blocks", "8",
+         "--model.chain.num-modes", "4", "--resume"]
+    )  # fmt: skip
+    assert (cfg.train.stage1_steps, cfg.model.flow.num_blocks, cfg.model.ddim_steps) == (7, 8, 12)
+    assert cfg.model.chain.num_modes == 4 and cfg.name == "table5_ddim12"
+    assert cfg.resume and not cfg.overwrite and not cfg.allow_config_change
+    cfg = launcher.parse(["quickstart", "--resume", "--allow-config-change"])
+    assert cfg.resume and cfg.allow_config_change and not cfg.overwrite
+    assert launcher.parse(["quickstart"]) == configs.get_config("quickstart")
+    with pytest.raises(SystemExit) as err:
+        launcher.parse(["quikstart"])
+    assert err.value.code == 2 and "Did you mean 'quickstart'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as err:
         launcher.parse(["quickstart", "--resume", "--overwrite"])
+    assert err.value.code == 2
+    assert "--resume and --overwrite exclude each other" in capsys.readouterr().err
 
 
 # --- Every field checked when the config is built, naming its flag --------------------------
@@ -82,14 +118,6 @@ BAD_FIELDS = [
     (TrainConfig, "fsdp", 0, "--train.fsdp"),
     (TrainConfig, "seed", -1, "--train.seed"),
     (TrainConfig, "stage1_steps", 2.5, "--train.stage1-steps"),
-    (ModelConfig, "num_modes", 0, "--model.num-modes"),
-    (ModelConfig, "dit_blocks", 0, "--model.dit-blocks"),
-    (ModelConfig, "num_refiner_layers", -1, "--model.num-refiner-layers"),
-    (ModelConfig, "lora_rank", -1, "--model.lora-rank"),
-    (ModelConfig, "preset", "huge", "--model.preset"),
-    (ModelConfig, "flow_space", "noise", "--model.flow-space"),
-    (EvalConfig, "ddim_steps", 0, "--eval.ddim-steps"),
-    (EvalConfig, "ddim_steps", 17, "--eval.ddim-steps"),
     (EvalConfig, "batch_size", 0, "--eval.batch-size"),
     (EvalConfig, "num_scenes", 0, "--eval.num-scenes"),
     (EvalConfig, "num_pictures", -1, "--eval.num-pictures"),
@@ -106,58 +134,99 @@ def test_config_rejects_bad_values_naming_the_flag(cls, field, value, flag):
         cls(**{field: value})
 
 
-def test_cli_rejects_bad_values_before_any_work(capsys):
-    for args in (["--train.base-lr", "inf"], ["--train.warmup-fraction", "1.5"],
-                 ["--model.num-modes", "0"], ["--data.num-workers", "2"]):  # fmt: skip
-        with pytest.raises(SystemExit) as err:
-            launcher.parse(["quickstart", *args])
-        assert err.value.code == 2, args
-    assert "--train.base-lr" in capsys.readouterr().err.replace("\n", "")
+def test_run_config_checks_name_the_flag():
+    lora = dataclasses.replace(ChainFlowConfig().encoder, lora_rank=-1)
+    with pytest.raises(ValueError, match=re.escape("--model.encoder.lora-rank")):
+        RunConfig(model=dataclasses.replace(ChainFlowConfig(), encoder=lora))
+    with pytest.raises(ValueError, match=re.escape("--resume and --overwrite")):
+        RunConfig(resume=True, overwrite=True)
+    with pytest.raises(ValueError, match=re.escape("--name")):
+        RunConfig(name="a/b")
 
 
-def _field_docstrings() -> dict[str, str]:
-    """{"train.base_lr": its docstring, ...} from the source of cfjax.training.config."""
-    tree = ast.parse(inspect.getsource(cfg_mod))
-    sections = {"DataConfig": "data", "ModelConfig": "model", "TrainConfig": "train",
-                "EvalConfig": "eval", "RunConfig": ""}  # fmt: skip
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (["--train.base-lr", "inf"], "--train.base-lr"),
+        (["--train.warmup-fraction", "1.5"], "--train.warmup-fraction"),
+        (["--model.chain.num-modes", "0"], "num_modes"),
+        (["--model.encoder.lora-rank", "-1"], "--model.encoder.lora-rank"),
+        (["--model.ddim-steps", "17"], "ddim_steps"),
+        (["--model.flow.space", "noise"], "--model.flow.space"),
+        (["--data.num-workers", "2"], "--data.num-workers"),
+    ],
+)
+def test_cli_rejects_bad_values_before_any_work(capsys, args, says):
+    with pytest.raises(SystemExit) as err:
+        launcher.parse(["quickstart", *args])
+    assert err.value.code == 2, args
+    assert says in " ".join(re.sub(r"[│╭╮╰╯─]", " ", capsys.readouterr().err).split())
+
+
+def _field_docstrings(module, classes: dict[str, str]) -> dict[str, str]:
+    """{"train.base_lr": its docstring, ...} from the source of `module`: the string that
+    follows each field of the named classes (class name -> flag prefix)."""
+    tree = ast.parse(inspect.getsource(module))
     docs = {}
     for node in tree.body:
-        if not (isinstance(node, ast.ClassDef) and node.name in sections):
+        if not (isinstance(node, ast.ClassDef) and node.name in classes):
             continue
         body = node.body
         for a, b in zip(body, body[1:]):
             if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr):
-                prefix = sections[node.name]
+                prefix = classes[node.name]
                 docs[f"{prefix}.{a.target.id}" if prefix else a.target.id] = b.value.value
+    return docs
+
+
+def _model_field_docstrings() -> dict[str, str]:
+    """Field docstrings of the model's configs (the --model.* flags) that exist."""
+    from cfjax.models import chain, chainflow, encoder, flow, scorer
+
+    docs = _field_docstrings(chainflow, {"ChainFlowConfig": "model"})
+    for module, cls, prefix in ((encoder, "EncoderConfig", "model.encoder"),
+                                (chain, "ChainConfig", "model.chain"),
+                                (flow, "FlowConfig", "model.flow"),
+                                (scorer, "ScorerConfig", "model.scorer")):  # fmt: skip
+        docs.update(_field_docstrings(module, {cls: prefix}))
     return docs
 
 
 def test_help_shows_each_fields_own_docstring(capsys, monkeypatch):
     monkeypatch.setenv("COLUMNS", "100")  # one column of panels
-    docs = _field_docstrings()
+    docs = _field_docstrings(
+        cfg_mod, {"DataConfig": "data", "TrainConfig": "train", "EvalConfig": "eval",
+                  "RunConfig": ""},
+    )  # fmt: skip
     nested = {"data", "model", "train", "eval"}
     every = [
         f"{s}.{f.name}"
-        for s, cls in (
-            ("data", DataConfig),
-            ("model", ModelConfig),
-            ("train", TrainConfig),
-            ("eval", EvalConfig),
-        )  # fmt: skip
+        for s, cls in (("data", DataConfig), ("train", TrainConfig), ("eval", EvalConfig))
         for f in dataclasses.fields(cls)
-    ] + [f.name for f in dataclasses.fields(RunConfig) if f.name not in nested]
+    ] + [f.name for f in dataclasses.fields(RunConfig) if f.name not in nested - {"model"}]
     assert sorted(docs) == sorted(every), "every config field needs a docstring (its --help)"
-    with pytest.raises(SystemExit):
-        launcher.parse(["quickstart", "--help"])
+    docs = {k: v for k, v in docs.items() if k not in nested} | _model_field_docstrings()
+    with pytest.raises(SystemExit) as err:
+        launcher.parse(["debug", "--help"])
+    assert err.value.code == 0
     text = " ".join(re.sub(r"[│╭╮╰╯─]", " ", capsys.readouterr().out).split())
-    for flag in ("--resume", "--overwrite", "--allow-config-change"):
+    for flag in ("--resume", "--overwrite", "--allow-config-change", "--model.chain.num-modes",
+                 "--model.flow.num-blocks", "--model.encoder.lora-rank"):  # fmt: skip
         assert flag in text
     for key, doc in docs.items():
-        flag = "--" + key.replace("_", "-")
+        flag = cfg_mod.flag(key)
         match = re.search(re.escape(flag) + r"[ ,]", text)
         assert match, flag
         help_text = text[match.end() : text.index("(default:", match.end())]
         assert " ".join(doc.split()) in help_text, (flag, help_text)
+    # the config list, with each config's description
+    for argv in (["--help"], ["--list"]):
+        with pytest.raises(SystemExit) as err:
+            launcher.parse(argv)
+        assert err.value.code == 0
+        text = " ".join(re.sub(r"[│╭╮╰╯─]", " ", capsys.readouterr().out).split())
+        for name, cfg in configs.REGISTRY.items():
+            assert name in text and " ".join(cfg.description.split()[:4]) in text, name
 
 
 # --- Data sets: training never writes into one it did not create -------------------------
@@ -264,7 +333,7 @@ def test_cli_reports_a_bad_data_set_in_one_line(tmp_path, capsys):
     ],
 )  # fmt: skip
 def test_launchers_print_run_faults_in_one_line(monkeypatch, capsys, error, code):
-    from experiments import main as main_launcher
+    from cfjax.experiments import main as main_launcher
 
     def fail(*args, **kwargs):
         raise error
@@ -282,8 +351,8 @@ def test_launchers_print_run_faults_in_one_line(monkeypatch, capsys, error, code
 
 def _started_run(data: pathlib.Path, run: pathlib.Path) -> RunConfig:
     """A run folder as a killed run leaves it: config.json and a checkpoint folder."""
-    config = launcher.parse(_cli(data, run))[0]
-    C.prepare(config, resume=False, overwrite=False)
+    config = launcher.parse(_cli(data, run))
+    C.prepare(config)
     (run / "stage1" / "checkpoints" / "2").mkdir(parents=True)
     return config
 
@@ -292,18 +361,24 @@ def test_resume_with_a_changed_config_is_refused(tiny_data, tmp_path):
     run = tmp_path / "run"
     config = _started_run(tiny_data, run)
     stored = (run / "config.json").read_text()
+    # config.json holds the model as built for the data set
+    assert json.loads(stored)["model"]["encoder"]["image_size"] == [16, 16]
     with pytest.raises(C.ConfigChangedError, match=r"--train\.seed: 0 -> 1.*--allow-config"):
         launcher.run(_cli(tiny_data, run, "--resume", "--train.seed", "1"))
-    with pytest.raises(C.ConfigChangedError, match=r"--model\.num-modes: None -> 8"):
-        launcher.run(_cli(tiny_data, run, "--resume", "--model.num-modes", "8"))
+    with pytest.raises(C.ConfigChangedError, match=r"--model\.chain\.num-modes: 4 -> 8"):
+        launcher.run(_cli(tiny_data, run, "--resume", "--model.chain.num-modes", "8"))
+    with pytest.raises(C.ConfigChangedError, match=r"--model\.flow\.num-blocks: 1 -> 2"):
+        launcher.run(_cli(tiny_data, run, "--resume", "--model.flow.num-blocks", "2"))
     assert (run / "config.json").read_text() == stored
-    # Evaluation and bookkeeping fields may change; asked for, any field may.
-    changed = launcher.parse(_cli(tiny_data, run, "--eval.ddim-steps", "4",
-                                  "--train.log-every", "5"))[0]  # fmt: skip
-    C.prepare(changed, resume=True, overwrite=False)
+    # Evaluation and bookkeeping fields may change, and so may the placeholders the data set
+    # fills; asked for, any field may.
+    changed = launcher.parse(_cli(tiny_data, run, "--model.ddim-steps", "4", "--train.log-every",
+                                  "5", "--model.flow.remat", "--model.encoder.image-size",
+                                  "32", "32", "--resume"))  # fmt: skip
+    C.prepare(changed)
     seed = dataclasses.replace(config, train=dataclasses.replace(config.train, seed=1))
     with pytest.warns(UserWarning, match=r"--train\.seed: 0 -> 1"):
-        C.prepare(seed, resume=True, overwrite=False, allow_config_change=True)
+        C.prepare(dataclasses.replace(seed, resume=True, allow_config_change=True))
     assert json.loads((run / "config.json").read_text())["train"]["seed"] == 1
 
 
@@ -314,8 +389,14 @@ def test_stage_spec_records_what_determines_the_stage(tiny_data):
     two = C.stage_identity(config, manifest, 2)
     assert one["fields"]["train.stage1_steps"] == 4 and "train.stage2_steps" not in one["fields"]
     assert two["fields"]["train.stage2_steps"] == 2 and "model.flow_context" in two["fields"]
-    assert "eval.ddim_steps" not in two["fields"] and "train.log_every" not in two["fields"]
+    assert two["fields"]["model.flow.num_blocks"] == 1
+    assert not any(k.startswith("model.flow.") for k in one["fields"])
+    assert one["fields"]["model.chain.num_modes"] == 4
+    for key in ("model.ddim_steps", "model.flow.remat", "train.log_every", "resume",
+                "model.encoder.image_size", "model.flow.vlm_dim"):  # fmt: skip
+        assert key not in two["fields"], key
     assert one["dataset"]["splits"] == {"test": 4, "train": 16}
+    assert one["dataset"]["bev_channels"] == manifest["bev_channels"]
     json.dumps(one)  # stored with each checkpoint as JSON
 
 
@@ -336,7 +417,7 @@ def test_loader_and_validation_flags_reach_the_stage(tiny_data, monkeypatch):
     spec.make_data()
     assert calls[0]["num_threads"] == 2
     assert calls[0]["on_bad_scene"] == "skip"
-    assert spec.validate_every == 3
+    assert spec.validates_at(3) and not spec.validates_at(2)
 
 
 # --- Multi-host launch from the environment -------------------------------------------------
@@ -362,6 +443,25 @@ def test_bad_distributed_environment_is_refused(monkeypatch, env, error):
         launch.distributed_from_env()
 
 
+def test_compilation_cache_helper(monkeypatch, tmp_path):
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "env"))
+        assert launch.enable_compilation_cache() == str(tmp_path / "env")
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "env")
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+        monkeypatch.chdir(tmp_path)
+        assert launch.enable_compilation_cache() == str(tmp_path / ".cache" / "jax")
+        assert launch.enable_compilation_cache("given") == str(tmp_path / "given")
+        import cfjax
+
+        assert cfjax.enable_compilation_cache is launch.enable_compilation_cache
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
 def test_distributed_is_off_unless_asked(monkeypatch):
     for value in (None, "", "0", "false"):
         if value is None:
@@ -371,28 +471,68 @@ def test_distributed_is_off_unless_asked(monkeypatch):
         assert launch.distributed_from_env() is False
 
 
-# --- End to end ------------------------------------------------------------------------------
+# --- Paired statistics of eval tables -------------------------------------------------------
 
 
-@pytest.mark.slow
-def test_tiny_two_stage_run_end_to_end(tiny_data, tmp_path):
-    run = tmp_path / "run"
-    cfg = launcher.parse(_cli(tiny_data, run, "--eval.num-pictures", "1"))[0]
-    results = C.train_and_evaluate(cfg)
-    summary = results["debug"]
-    assert summary["num_scenes"] == 4
-    assert all(0.0 <= summary[k] <= 1.0 for k in ("pdms", "nc", "dac", "ttc", "ep", "comfort"))
-    assert json.loads((run / "eval.json").read_text()) == results
-    assert "| debug |" in (run / "eval.md").read_text()
-    assert sorted(p.name for p in (run / "pictures").glob("*.png")) == ["debug_00.png"]
-    for stage, steps in (("stage1", cfg.train.stage1_steps), ("stage2", cfg.train.stage2_steps)):
-        lines = (run / stage / "metrics.jsonl").read_text().splitlines()
-        logged = json.loads(lines[0])
-        assert {"loss", "lr", "samples_per_second", "traj", "scorer"} <= set(logged)
-        assert any((run / stage / "tensorboard").iterdir())
-        assert ck.Checkpointer(run / stage / "checkpoints").steps()[-1] == steps
-    stage2 = [json.loads(x) for x in (run / "stage2" / "metrics.jsonl").read_text().splitlines()]
-    assert stage2[0]["diffusion"] > 0.0 and stage2[0]["refined_traj"] > 0.0
-    # A second launch without --resume / --overwrite refuses to touch the run.
-    with pytest.raises(ck.RunFolderExistsError):
-        C.train_and_evaluate(cfg)
+def _evaluation(pdms, ids=None) -> ev.Evaluation:
+    pdms = np.asarray(pdms, np.float64)
+    per_scene = {k: pdms for k in ev.SUBSCORES}
+    ids = np.arange(len(pdms)) if ids is None else np.asarray(ids)
+    return ev.Evaluation(ev.summarize(per_scene), per_scene, ids)
+
+
+def test_paired_difference_by_hand(tmp_path):
+    # d = a - b = (0.5, 0, 0.2, 0.2): mean 0.225; deviations (0.275, -0.225, -0.025, -0.025),
+    # sum of squares 0.1275, std (ddof 1) sqrt(0.1275 / 3) = 0.206155, se = 0.206155 / 2.
+    base = _evaluation([0.5, 0.5, 0.6, 0.7])
+    better = _evaluation([1.0, 0.5, 0.8, 0.9])
+    # d = (0.1, -0.1, 0, 0): mean 0, within 2 SE
+    same = _evaluation([1.1, 0.4, 0.8, 0.9])
+    paired = ev.paired_differences({"base": base, "better": better, "same": same})
+    assert list(paired) == ["better", "same"]
+    p = paired["better"]
+    assert p.versus == "base" and p.num_scenes == 4
+    assert p.diff == pytest.approx(0.225) and p.se == pytest.approx(0.1030776, rel=1e-6)
+    assert not p.within  # 0.225 > 2 * 0.1031
+    q = paired["same"]
+    assert q.versus == "better" and q.diff == pytest.approx(0.0, abs=1e-12) and q.within
+    table = ev.write_report(tmp_path, {k: e.summary for k, e in
+                                       {"base": base, "better": better, "same": same}.items()},
+                            paired)  # fmt: skip
+    rows = table.splitlines()
+    assert "ΔPDMS vs row above ± SE" in rows[0]
+    assert rows[2].endswith("| 4 | |")
+    assert rows[3].endswith("| +22.50 ± 10.31 |")
+    assert rows[4].endswith("(within 2 SE) |") and "+0.00 ± 4.08" in rows[4]
+    stored = json.loads((tmp_path / "eval_paired.json").read_text())
+    assert stored["better"]["within_2se"] is False and stored["same"]["within_2se"] is True
+    assert (tmp_path / "eval.md").read_text() == table + "\n"
+    with pytest.raises(ValueError, match="different scenes"):
+        ev.paired_differences({"a": base, "b": _evaluation([1, 1, 1, 1], ids=[0, 1, 2, 9])})
+    # without paired statistics the table is as before
+    assert "ΔPDMS" not in ev.markdown_table({"base": base.summary})
+
+
+# --- Packaging --------------------------------------------------------------------------------
+
+
+def test_wheel_holds_no_top_level_experiments_package():
+    import importlib
+    import tomllib
+
+    import setuptools
+
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    project = tomllib.loads((repo / "pyproject.toml").read_text())
+    include = project["tool"]["setuptools"]["packages"]["find"]["include"]
+    found = setuptools.find_packages(str(repo), include=include)
+    assert "cfjax.experiments" in found and "cfjax.training" in found
+    assert not [p for p in found if not p.startswith("cfjax")], found
+    module, _, attr = project["project"]["scripts"]["cfjax-train"].partition(":")
+    assert getattr(importlib.import_module(module), attr) is launcher.main
+    # the checkout shims run the packaged launchers
+    from cfjax.experiments import main as main_launcher
+    from experiments import main as main_shim
+    from experiments import train as train_shim
+
+    assert train_shim.main is launcher.main and main_shim.main is main_launcher.main

@@ -13,15 +13,9 @@ from conftest import load_fixture
 from flax import nnx
 
 from cfjax import diffusion
-from cfjax.models.flow import (
-    Flow,
-    FlowConfig,
-    count_params,
-    flow_from_state_dict,
-    official_param_count,
-    rope_tables,
-    timestep_sinusoid,
-)
+from cfjax.models.flow import Flow, FlowConfig, rope_tables
+from cfjax.models.layers import count_params, layer_at, sincos_embedding
+from cfjax.models.torch_convert import load_flow, official_param_count
 
 SMALL = FlowConfig(d_model=32, num_heads=4, d_ffn=64, num_blocks=2, num_poses=8, vlm_dim=24)
 
@@ -42,7 +36,7 @@ def official(name: str):
 @pytest.fixture(scope="module", params=["dit_decoder.npz", "dit_decoder_ext.npz"])
 def loaded(request):
     z, cfg, params = official(request.param)
-    return z, cfg, params, flow_from_state_dict(params, cfg)
+    return z, cfg, params, load_flow(params, cfg)
 
 
 def abstract(cfg: FlowConfig) -> Flow:
@@ -109,7 +103,7 @@ def test_official_forward_parity_and_param_count(loaded):
 
 def test_official_embeddings():
     z, cfg, _ = official("dit_decoder_ext.npz")
-    sin = timestep_sinusoid(z["emb/sinusoidal_t"], cfg.d_model)
+    sin = sincos_embedding(z["emb/sinusoidal_t"], cfg.d_model)
     assert rel_err(sin, z["emb/sinusoidal_out"]) < 1e-4
     cos, sin = rope_tables(z["emb/rope_cos"].shape[2], cfg.head_dim)
     assert rel_err(cos, z["emb/rope_cos"][0, 0]) < 1e-6
@@ -119,17 +113,17 @@ def test_official_embeddings():
 def test_loader_rejects_bad_state_dicts():
     _, cfg, params = official("dit_decoder.npz")
     with pytest.raises(ValueError, match="missing"):
-        flow_from_state_dict({k: v for k, v in params.items() if "blocks.1." not in k}, cfg)
+        load_flow({k: v for k, v in params.items() if "blocks.1." not in k}, cfg)
     with pytest.raises(ValueError, match="unexpected"):
-        flow_from_state_dict({**params, "extra.weight": np.zeros(3)}, cfg)
+        load_flow({**params, "extra.weight": np.zeros(3)}, cfg)
     bad = dict(params)
     rows, cols = params["blocks.0.ffn.0.weight"].shape
     bad["blocks.0.ffn.0.weight"] = np.zeros((rows - 1, cols), np.float32)
     with pytest.raises(ValueError, match="blocks.0.ffn.0.weight"):
-        flow_from_state_dict(bad, cfg)
+        load_flow(bad, cfg)
     prefixed = {f"trajectory_decoder.diffusion_decoder.{k}": v for k, v in params.items()}
     prefixed["score_decoder.x"] = np.zeros(2)
-    flow = flow_from_state_dict(prefixed, cfg, prefix="trajectory_decoder.diffusion_decoder.")
+    flow = load_flow(prefixed, cfg, prefix="trajectory_decoder.diffusion_decoder.")
     assert count_params(flow) == official_param_count(params)
 
 
@@ -148,9 +142,9 @@ def test_adaln_zero_outputs_exactly_zero_at_init():
     assert eps.shape == x["noisy"].shape
     assert np.all(np.asarray(eps) == 0.0)
     # the modulations and the output layer start at zero, the rest does not
-    for layer in (flow.blocks[0].adaln, flow.blocks[1].adaln, flow.final_adaln, flow.output):
+    for layer in (flow.blocks.adaln, flow.final_adaln, flow.output):  # every block's adaLN
         assert np.all(np.asarray(layer.kernel[...]) == 0.0)
-    assert np.any(np.asarray(flow.blocks[1].ffn_in.kernel[...]) != 0.0)
+    assert np.any(np.asarray(layer_at(flow.blocks, 1).ffn_in.kernel[...]) != 0.0)
 
 
 def test_paper_preset_shapes():
@@ -220,9 +214,9 @@ def test_fully_padded_context_contributes_nothing():
     x = inputs(SMALL, length=5)
     ctx = jitted(flow, "encode_context")(x["vlm"], jnp.zeros((2, 5), bool)).validate()
     assert np.all(np.asarray(ctx.pooled) == 0.0)
-    assert len(ctx.keys) == SMALL.num_blocks and ctx.keys[0].shape == (2, 4, 5, 8)
-    with pytest.raises(ValueError, match=r"FlowContext.keys\[1\]"):
-        ctx.replace(keys=(ctx.keys[0], ctx.keys[1][:, :, :3])).validate()
+    assert ctx.keys.shape == (SMALL.num_blocks, 2, 5, 4, 8)  # (NB, B, L, H, hd)
+    with pytest.raises(ValueError, match=r"FlowContext.*values"):
+        ctx.replace(values=ctx.values[:, :, :3]).validate()
     eps = jitted(flow, "denoise")(x["noisy"], x["t"], x["ego_status"], ctx)
     assert np.all(np.isfinite(np.asarray(eps)))
 

@@ -146,7 +146,7 @@ def test_all_sub_scores_from_relative_poses(fixture):
     exact = _score(scenes, candidates, jnp.asarray(knots), jnp.asarray(queries))
     _assert_matches(exact, d, float_atol=1e-8)
     # Ideal 0.1 s grid: the sub-scores still match; progress moves by up to the 1.6e-4 m
-    # change of the simulated poses (README 4.1), and one first-collision step moves by one
+    # change of the simulated poses with ideal times, and one first-collision step moves by one
     # (scene agent_appears_late: the ego and a late agent touch by less than that).
     k0 = jnp.broadcast_to(jnp.arange(9) * 500_000, knots.shape)
     q0 = jnp.broadcast_to(jnp.arange(41) * 100_000, queries.shape)

@@ -46,12 +46,12 @@ def test_interpolation_parity_microsecond_and_ideal_times(cases):
     want = cases["proposal_states"]
     err = np.abs(np.asarray(prop) - want)
     err[..., 2] = _angle_err(prop[..., 2], want[..., 2])
-    # 5e-10 m: float64 rounding at UTM-size coordinates (fixture README section 1).
+    # 5e-10 m: float64 rounding at UTM-size coordinates.
     assert err[..., :2].max() < 1e-9, err[..., :2].max()
     assert err[..., 2:].max() < 1e-12, err[..., 2:].max()
     ideal = _interpolate(init, rel, *_ideal_times(len(init)))
     err = np.abs(np.asarray(ideal)[..., :2] - want[..., :2]).max()
-    assert err < 5e-5, err  # README 4.1: ideal times move poses by up to ~3e-5 m
+    assert err < 5e-5, err  # ideal times move poses by up to ~3e-5 m
     # The default (no times) is the ideal grid.
     default = T.interpolate_proposal(init[:2], rel[:2])
     np.testing.assert_allclose(default, ideal[:2], rtol=0, atol=1e-9)
@@ -80,7 +80,7 @@ def test_full_chain_from_relative_poses(cases):
     )
     assert np.abs(np.asarray(exact)[..., :2] - want).max() < 1e-8
     ideal = _simulate(init, rel, *_ideal_times(len(init)))
-    # README 4.1: ideal times move simulated poses by up to 1.6e-4 m.
+    # Ideal times move simulated poses by up to 1.6e-4 m.
     assert np.abs(np.asarray(ideal)[..., :2] - want).max() < 1e-3
 
 
@@ -90,7 +90,7 @@ def test_true_jerk_penalty_is_a_different_fit(cases):
     fit = jax.jit(T.fit_profiles, static_argnums=1)
     v_jerk, _ = fit(prop, T.TrackerParams(true_jerk_penalty=True))
     diff = np.abs(np.asarray(v_jerk) - cases["velocity_profile"]).max(-1)
-    assert diff.max() > 1e-3  # several m/s on extreme cases (README 5.1)
+    assert diff.max() > 1e-3  # several m/s on extreme cases (NAVSIM's ridge regulariser)
 
 
 def test_batched_float32_straight_line_and_standstill():

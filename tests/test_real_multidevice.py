@@ -3,7 +3,7 @@ CPU devices: losses, every loss term and the updated parameters agree to float t
 
 Stage I trains the encoder's LoRA weights, the Chain and the scorer with online PDM targets
 (the ViT is frozen, and its patch embedding is split over fsdp); stage II starts from stage I
-(`chainflow.stage_two_init`) and trains everything with the Flow. Both go through
+(`pipeline.stage_two_init`) and trains everything with the Flow. Both go through
 `loop.run_stage` on the library's stage specs for the tiny model and world of
 `real_chainflow.py`, in two worker processes run side by side (one per mesh; 2 cores).
 Like the other real-model tests, the workers compile at XLA backend optimisation level 0
@@ -64,8 +64,8 @@ def test_real_chainflow_eight_devices_equal_one_device(tmp_path):
         np.testing.assert_allclose(eight["metrics"], one["metrics"], rtol=1e-5)
         paths = [str(p) for p in one["paths"]]
         n = len(paths)
-        # Measured: parameters (values up to ~1) to 5.2e-7 absolute apart from the key biases
-        # (1.0e-4, see `real_chainflow.shift_invariant`); atol leaves a 20x margin.
+        # Measured: parameters (values up to ~1) to 5.2e-7 absolute apart from the query / key
+        # biases (1.0e-4, see `real_chainflow.shift_invariant`); atol leaves a 20x margin.
         R.assert_params_close(
             [eight[f"p{j}"] for j in range(n)], [one[f"p{j}"] for j in range(n)], paths,
             rtol=1e-5, atol=1e-5, lr_sum=R.lr_sum(config, 2),

@@ -1,12 +1,15 @@
-"""The real ChainFlow-VLA stage I (encoder LoRA, Chain, scorer, online PDM targets) in fresh
-processes: a SIGKILL mid-run then resume is bitwise equal to an uninterrupted run, and the
+"""The real ChainFlow-VLA in fresh processes: a SIGKILL mid-run of stage I (encoder LoRA,
+Chain, scorer, online PDM targets) then resume is bitwise equal to an uninterrupted run; the
 multi-host launch through the real command line (`CFJAX_DISTRIBUTED=1 python -m
-experiments.train debug ...`, two processes on 127.0.0.1, gloo on CPU) trains what one
-process fed the same global batches trains.
+experiments.train debug ...`, two processes on 127.0.0.1, gloo on CPU) trains in stage I
+what one process fed the same global batches trains, goes on to stage II and evaluates,
+leaving the whole run folder (metrics, TensorBoard, checkpoints of both stages, eval.json,
+eval.md, a picture); `cfjax.load_planner` loads that run's planner back, and it plans what
+the run evaluated.
 
 The 1-process reference and the killed run are `real_train_worker.py`, i.e. `loop.run_stage`
-on the library's stage spec (`chainflow._stage_spec`) for the tiny model and world of
-`real_chainflow.py` (the library's "tiny" preset, the one the `debug` config uses). The
+on the library's stage spec (`pipeline._stage_spec`) for the tiny model and world of
+`real_chainflow.py` (the `tiny_model` preset, the one the `debug` config uses). The
 reference is fed the global batches of the 2-process run (`real_chainflow.ConcatenatedShards`),
 and the killed run is fed the same.
 
@@ -25,6 +28,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import shutil
 import signal
 import socket
 import sys
@@ -44,6 +48,7 @@ pytestmark = pytest.mark.slow
 HERE = pathlib.Path(__file__).parent
 REPO = HERE.parent
 STEPS = 6  # checkpoints at steps 2, 4 and the final 6
+STAGE2_STEPS = 2  # of the CLI run
 TIMEOUT = 1200  # s per process; the machine may be busy with other tests
 
 
@@ -72,8 +77,8 @@ def _cli_process(w: procs.Workers, root: pathlib.Path, port: int, index: int):
     cmd = [
         sys.executable, "-m", "experiments.train", "debug", "--data.path", str(root / "data"),
         "--workdir", str(root / "two"), "--train.stage1-steps", str(STEPS),
-        "--train.stage2-steps", "0", "--eval.num-scenes", str(R.TEST_SCENES),
-        "--eval.batch-size", str(R.TEST_SCENES), "--eval.num-pictures", "0",
+        "--train.stage2-steps", str(STAGE2_STEPS), "--eval.num-scenes", str(R.TEST_SCENES),
+        "--eval.batch-size", str(R.TEST_SCENES), "--eval.num-pictures", "1",
     ]  # fmt: skip
     env = _env(
         root, CFJAX_DISTRIBUTED="1", CFJAX_COORDINATOR=f"127.0.0.1:{port}",
@@ -112,9 +117,9 @@ def runs(tmp_path_factory):
         victim.proc.send_signal(signal.SIGKILL)
         killed = {"alive_at_kill": alive, "returncode": w.wait(victim, 60)}
         killed["final_before_resume"] = (root / "killed" / "final.npz").exists()
-        two_logs = [w.finish(p, TIMEOUT) for p in two]
         resumed = _worker(w, "resumed run", root, "killed", "--halves", "2")
         killed["resume_log"] = w.finish(resumed, TIMEOUT)
+        two_logs = [w.finish(p, TIMEOUT) for p in two]
     return root, killed, two_logs
 
 
@@ -131,11 +136,11 @@ def test_real_sigkill_then_resume_is_bitwise_equal(runs):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
-def _checkpoint_params(stage_dir: pathlib.Path, manifest: dict, step: int) -> dict:
+def _checkpoint_params(stage_dir: pathlib.Path, manifest: dict, step: int, flow=False) -> dict:
     """{key path: array} of the inference parameters a run saved at `step`, restored onto
     this process's one device (the saving run's two processes are gone)."""
-    abstract = nnx.eval_shape(lambda: cf.ChainFlow(R.model_config(manifest, False),
-                                                   rngs=nnx.Rngs(0)))  # fmt: skip
+    model = R.model_config(manifest, flow)
+    abstract = nnx.eval_shape(lambda: cf.ChainFlow(model, rngs=nnx.Rngs(0)))
     _, state = nnx.split(abstract)
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), state)
@@ -173,3 +178,71 @@ def test_real_two_processes_through_the_cli_equal_one(runs):
     # The launch evaluated the test split once, written by process 0.
     report = json.loads((root / "two" / "eval.json").read_text())
     assert report["debug"]["num_scenes"] == R.TEST_SCENES
+
+
+def test_real_cli_run_leaves_the_whole_run_folder(runs, monkeypatch, capsys):
+    """What a user's `experiments.train debug` run leaves: metrics, TensorBoard events and
+    checkpoints of both stages, the evaluation report and a picture."""
+    root, _, _ = runs
+    run = root / "two"
+    summary = json.loads((run / "eval.json").read_text())["debug"]
+    assert summary["num_scenes"] == R.TEST_SCENES
+    assert all(0.0 <= summary[k] <= 1.0 for k in ("pdms", "nc", "dac", "ttc", "ep", "comfort"))
+    assert "| debug |" in (run / "eval.md").read_text()
+    assert sorted(p.name for p in (run / "pictures").glob("*.png")) == ["debug_00.png"]
+    for stage, steps in (("stage1", STEPS), ("stage2", STAGE2_STEPS)):
+        logged = R.metrics_log(run / stage)
+        assert len(logged) == steps
+        assert {"loss", "lr", "samples_per_second", "traj", "scorer"} <= set(logged[0])
+        assert any((run / stage / "tensorboard").iterdir())
+        assert ck.Checkpointer(run / stage / "checkpoints").steps()[-1] == steps
+    stage2 = R.metrics_log(run / "stage2")
+    assert stage2[0]["diffusion"] > 0.0 and stage2[0]["refined_traj"] > 0.0
+    # A second launch without --resume / --overwrite refuses to touch the run.
+    from cfjax.experiments import train as launcher
+
+    monkeypatch.delenv("CFJAX_DISTRIBUTED", raising=False)
+    argv = ["debug", "--data.path", str(root / "data"), "--workdir", str(run)]
+    assert launcher.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "already has checkpoints" in err and "--resume" in err
+
+
+def test_load_planner_restores_the_runs_planner(runs, tmp_path):
+    """`cfjax.load_planner` rebuilds the model from the run's config.json alone and restores
+    the newest stage's weights (the planning with them runs in notebook 04's test)."""
+    import cfjax
+    from cfjax.experiments.configs import get_config
+    from cfjax.training.config import for_dataset
+
+    root, _, _ = runs
+    run = root / "two"
+    manifest = R.read_manifest(root / "data")
+    graphdef, state, config = cfjax.load_planner(run)
+    assert config.model == for_dataset(get_config("debug").model, manifest)
+    assert config.model.use_flow and config.name == "debug"
+    assert config.train.stage2_steps == STAGE2_STEPS
+    assert nnx.merge(graphdef, state).config == config.model
+    want = _checkpoint_params(run / "stage2", manifest, STAGE2_STEPS, flow=True)
+    got = dict(zip(R.leaf_paths(state), R.host_leaves(state)))
+    assert got.keys() == want.keys() and any("flow" in k for k in got)
+    for k in got:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    # A chosen step; a missing one names the steps there are.
+    assert cfjax.load_planner(run, step=STAGE2_STEPS)[2].model.use_flow
+    with pytest.raises(FileNotFoundError, match=r"no step 1; it has \[2\]"):
+        cfjax.load_planner(run, step=1)
+    # A run with stage I only gives the planner without the Flow: the stage-I weights.
+    only = tmp_path / "only_stage1"
+    only.mkdir()
+    (only / "config.json").write_text((run / "config.json").read_text())
+    shutil.copytree(run / "stage1", only / "stage1")
+    _, state1, config1 = cfjax.load_planner(only)
+    assert not config1.model.use_flow
+    got = dict(zip(R.leaf_paths(state1), R.host_leaves(state1)))
+    want = _checkpoint_params(run / "stage1", manifest, STEPS)
+    assert got.keys() == want.keys() and not any("flow" in k for k in got)
+    for k in got:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        cfjax.load_planner(tmp_path / "nothing")

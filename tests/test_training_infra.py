@@ -84,8 +84,7 @@ def test_checkpoint_round_trip_and_corrupt_latest_skipped(tmp_path):
     saved = {}
     for i in range(3):
         state, _ = step_fn(state, shd.shard_batch(toy_batch(i), mesh), jax.random.key(0))
-        params = nnx.merge_state(state.params, state.frozen)
-        ckpt.save(i + 1, state, params, {"pos": i + 1}, {"name": "toy"}, {ck.BEST_METRIC: -i})
+        ckpt.save(i + 1, state, {"pos": i + 1}, {"name": "toy"}, {ck.BEST_METRIC: -i})
         saved[i + 1] = jax.tree.map(np.asarray, state)
     # Keep the last 2 plus the best (step 1 has the highest metric).
     assert ckpt.steps() == [1, 2, 3]

@@ -115,11 +115,19 @@ def test_expert_obeys_red_light_and_closed_exit(cfg):
 
 
 def test_long_target_and_resampling_match_definitions():
+    # The release's long target: a cubic spline through the 10 poses, exact on a cubic in
+    # time, sampled at t = 0.528, 1.083, 1.667, 2.278, 2.917, 3.583, 4.278, 5.000 s (not at
+    # 0.625 s steps, and not linear).
     t = 0.5 * np.arange(1, 11)
-    poses10 = np.stack([8.0 * t, 0.1 * t, 0.02 * t], -1)
-    long = planner.long_target(poses10)
-    t8 = 5.0 / 8.0 * np.arange(1, 9)
-    np.testing.assert_allclose(long, np.stack([8.0 * t8, 0.1 * t8, 0.02 * t8], -1), atol=1e-12)
+
+    def f(t):
+        return np.stack([8.0 * t + 0.3 * t**2, 0.1 * t**3, 0.02 * t**2], -1)
+
+    long = planner.long_target(f(t))
+    t8 = np.array([0.52778, 1.08333, 1.66667, 2.27778, 2.91667, 3.58333, 4.27778, 5.0])
+    np.testing.assert_allclose(long, f(t8), atol=2e-4)
+    k = np.arange(8)
+    np.testing.assert_allclose(long, f(0.5 * (k + (k + 1) * (k + 2) / 36 + 1)), atol=1e-9)
     rng = np.random.default_rng(0)
     poses = np.cumsum(rng.uniform(-1, 3, (3, 8, 3)), axis=1)
     ours = planner.resample_poses(poses, 41)

@@ -65,7 +65,11 @@ def toy_stage(
 ):
     """A StageSpec of the toy model; `poison_step` makes that step's batch NaN (a NaN loss),
     `nan_grad_step` gives that step NaN gradients but a finite loss (NaN parameters after it).
-    `validate` replaces the constant validation; `overrides` set other StageSpec fields."""
+    `validate` replaces the constant validation; `overrides` set other StageSpec fields or
+    TrainConfig fields (log_every, fsdp, ...)."""
+    import dataclasses
+
+    from cfjax.training.config import TrainConfig
     from cfjax.training.loop import StageSpec
 
     class Data(ToyData):
@@ -78,6 +82,9 @@ def toy_stage(
                                             np.float32)  # fmt: skip
             return batch
 
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    train = dict(batch_size=16, base_lr=1e-2, log_every=5, checkpoint_every=checkpoint_every)
+    train.update({k: v for k, v in overrides.items() if k in train_fields})
     fields = dict(
         name="toy",
         make_model=lambda rngs: Toy(rngs),
@@ -85,11 +92,10 @@ def toy_stage(
         loss_fn=toy_loss,
         make_data=Data,
         total_steps=total_steps,
-        global_batch=16,
-        base_lr=1e-2,
-        log_every=5,
-        checkpoint_every=checkpoint_every,
+        train=TrainConfig(**train),
+        stage=0,
         validate=validate or (lambda g, p, f: {"val_pdms": 0.5}),
         progress=False,
     )
-    return StageSpec(**{**fields, **overrides})
+    fields.update({k: v for k, v in overrides.items() if k not in train_fields})
+    return StageSpec(**fields)

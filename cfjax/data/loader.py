@@ -448,8 +448,17 @@ def pad_scene(rec: dict, pad: PadConfig, bev_size: int, vlm_dim: int | None = No
         "vlm_length": np.int32(n_l),
         "expert": rec["expert"].astype(np.float32),
         "expert_long": rec["expert_long"].astype(np.float32),
+        "expert_blind": rec["expert_blind"].astype(np.float32),
         "reference": rec["reference"].astype(np.float32),
         "traffic_light": np.int32(rec["traffic_light"]),
+        "route_exit": np.int32(rec["route_exit"]),
+        "stop_distance": np.float32(rec["stop_distance"]),
+        "hazard": np.bool_(rec["hazard"]),
+        "hazard_distance": np.float32(rec["hazard_distance"]),
+        "decision_distance": np.float32(rec["decision_distance"]),
+        "twin_id": np.int32(rec["twin_id"]),
+        "twin_fact": np.int32(rec["twin_fact"]),
+        "twin_side": np.int32(rec["twin_side"]),
         "closed_exit": np.int32(rec["closed_exit"]),
         "construction": np.bool_(rec["construction"]),
         "lead_braking": np.bool_(rec["lead_braking"]),
@@ -488,8 +497,17 @@ def batch_spec(batch_size: int, pad: PadConfig, bev_channels: int, bev_size: int
         "vlm_length": ((b,), np.int32),
         "expert": ((b, 8, 3), np.float32),
         "expert_long": ((b, 8, 3), np.float32),
+        "expert_blind": ((b, 8, 3), np.float32),
         "reference": ((b, 8, 3), np.float32),
         "traffic_light": ((b,), np.int32),
+        "route_exit": ((b,), np.int32),
+        "stop_distance": ((b,), np.float32),
+        "hazard": ((b,), np.bool_),
+        "hazard_distance": ((b,), np.float32),
+        "decision_distance": ((b,), np.float32),
+        "twin_id": ((b,), np.int32),
+        "twin_fact": ((b,), np.int32),
+        "twin_side": ((b,), np.int32),
         "closed_exit": ((b,), np.int32),
         "construction": ((b,), np.bool_),
         "lead_braking": ((b,), np.bool_),
@@ -641,7 +659,11 @@ def _check_pdm_inputs(values: dict) -> None:
     bound: dict[str, tuple[int, str]] = {}
     batch: tuple[int, ...] | None = None
     for name, (dtypes, dims) in _pdm_hints().items():
+        if name not in values:
+            continue
         value = values[name]
+        if value is None:
+            continue
         dtype = np.dtype(value.dtype if hasattr(value, "dtype") else np.asarray(value).dtype)
         if dtype.name not in dtypes:
             raise ValueError(f"to_pdm_scene: field {name!r} has dtype {dtype.name}, wanted "
@@ -681,6 +703,10 @@ def _check_pdm_inputs(values: dict) -> None:
                                      f"values, first at index {first_bad}")  # fmt: skip
 
 
+def _required(field: dataclasses.Field) -> bool:
+    return field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING
+
+
 def to_pdm_scene(batch: dict, check: bool = True) -> PDMScene:
     """The PDM score's `PDMScene` from a batch (or one padded scene).
 
@@ -688,8 +714,12 @@ def to_pdm_scene(batch: dict, check: bool = True) -> PDMScene:
     and batch dims agreeing across fields, floats finite and masks prefixes (values only
     outside jit); errors name the field. check=False skips all but the presence check.
     """
-    names = [f.name for f in dataclasses.fields(PDMScene)]
-    missing = [n for n in names if n not in batch]
+    # Fields with a default (optional extras of the score) are passed on only when present.
+    required = [f.name for f in dataclasses.fields(PDMScene) if _required(f)]
+    names = required + [
+        f.name for f in dataclasses.fields(PDMScene) if not _required(f) and f.name in batch
+    ]
+    missing = [n for n in required if n not in batch]
     if missing:
         raise ValueError(f"to_pdm_scene: the batch lacks {', '.join(missing)} (PDMScene "
                          "fields; build batches with cfjax.data.pad_scene or "

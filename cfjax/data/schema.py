@@ -13,6 +13,10 @@ BEV bytes per channel, NT caption bytes.
 Schema version history:
     1  first version (agents over 51 steps at 0.1 s: 0 .. 5 s, since the PDM score's TTC looks
        ahead up to 4.9 s).
+    2  semantic facts the PDM score sees: expert_blind, route_exit, stop_distance, hazard,
+       hazard_distance, decision_distance, twin_id / twin_fact / twin_side (twin split);
+       expert_long became the release's cubic spline (at t = 0.528 .. 5 s, no longer linear
+       at 0.625 s steps), so v1 targets differ too.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import dataclasses
 import ml_dtypes
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 SHARD_FORMAT = "cfjax-scene-shard"
 
 
@@ -51,7 +55,8 @@ FIELDS: tuple[Field, ...] = (
     Field("ego_status", "float32", (11,), "model input: pose 3, velocity 2, accel 2, command 4"),
     Field("initial_state", "float32", (11,), "NAVSIM StateIndex ego state for the PDM score"),
     Field("expert", "float32", (8, 3), "expert trajectory, 8 poses at 0.5 s"),
-    Field("expert_long", "float32", (8, 3), "10 expert poses (5 s) resampled to 8"),
+    Field("expert_long", "float32", (8, 3), "cubic spline of the 10 expert poses, 8 at 0.53..5 s"),
+    Field("expert_blind", "float32", (8, 3), "expert of the same scene with every fact off"),
     Field("reference", "float32", (8, 3), "PDM-Closed-style reference, 8 poses at 0.5 s"),
     Field("reference_candidates", "float32", ("K", 8, 3), "candidates the reference is from"),
     Field("bev", "uint8", ("CH", "NB"), "binary BEV raster, np.packbits over H*W per channel"),
@@ -72,10 +77,18 @@ FIELDS: tuple[Field, ...] = (
     Field("agent_id", "int32", ("A",), "track id, unique within the scene"),
     Field("traffic_light", "int8", (), "0 none, 1 green, 2 red (not in the BEV)"),
     Field("closed_exit", "int8", (), "-1 none, else the closed exit's command (not in the BEV)"),
+    Field("route_exit", "int8", (), "junction: the exit the PDM route takes (command), else -1"),
+    Field("stop_distance", "float32", (), "junction: route distance to the stop line [m], or -1"),
+    Field("hazard", "bool", (), "a stalled vehicle or road works beyond the raster (caption)"),
+    Field("hazard_distance", "float32", (), "route distance to the hazard's rear [m], or -1"),
     Field("construction", "bool", (), "a construction zone lowers the limit (not in the BEV)"),
     Field("lead_braking", "bool", (), "the lead car's brake lights are on (not in the BEV)"),
     Field("lane_change", "int8", (), "expert lane change: +1 left, -1 right, 0 none"),
     Field("speed_limit", "float32", (), "lowest speed limit ahead [m/s]"),
+    Field("decision_distance", "float32", (), "4 s path length between yielding and going [m]"),
+    Field("twin_id", "int32", (), "twin split: the pair index, else -1"),
+    Field("twin_fact", "int8", (), "twin split: cfjax.world.scenes.FACTS index, else -1"),
+    Field("twin_side", "int8", (), "twin split: 1 fact on, 0 fact off, else -1"),
     Field("caption", "uint8", ("NT",), "UTF-8 caption of the scene's semantics"),
     Field("vlm_hidden", "bfloat16", ("L", "D"), "VLM hidden states, unpadded, true length L"),
 )

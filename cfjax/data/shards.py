@@ -138,7 +138,8 @@ class ShardReader:
                 "-",
                 "schema_version",
                 f"shard has schema v{header.get('schema_version')}, this cfjax reads "
-                f"v{SCHEMA_VERSION}; regenerate or convert the data set",
+                f"v{SCHEMA_VERSION}; regenerate the data set (python -m cfjax.world.generate "
+                "--out DIR --overwrite ...) or convert it again",
             )
         self.header = header
         self.meta = header["meta"]

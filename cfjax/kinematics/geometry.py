@@ -1,7 +1,7 @@
 """Planar geometry: angle wrapping, SE(2) frame changes, oriented boxes, NAVSIM resampling.
 
-Conventions (NAVSIM v1, REFERENCE.md section 1): poses are (x, y, heading) in metres and
-radians, x forward, y left, heading counter-clockwise from +x, wrapped to (-pi, pi].
+Conventions (NAVSIM v1): poses are (x, y, heading) in metres and radians, x forward, y left,
+heading counter-clockwise from +x, wrapped to (-pi, pi].
 Every function accepts any number of leading batch dimensions.
 """
 
@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-# nuPlan Pacifica, the ego vehicle of NAVSIM (navsim_pdm fixture README section 4.0).
+# nuPlan's Chrysler Pacifica parameters, the ego vehicle of NAVSIM.
 EGO_LENGTH = 5.176  # m
 EGO_WIDTH = 2.297  # m
 EGO_REAR_AXLE_TO_CENTER = 1.461  # m, box centre ahead of the rear axle

@@ -1,6 +1,6 @@
 """The Chain's kinematic integrator (official release) and its inverse.
 
-Forward model, one step of length dt (REFERENCE.md section 2), controls u = (a, omega):
+Forward model of the release, one step of length dt, controls u = (a, omega):
 
     v'     = max(v + a dt, 0)
     theta' = wrap(theta + omega dt)

@@ -2,8 +2,8 @@
 
 Savitzky-Golay in scipy's 'interp' mode is linear in the signal, so each stage is one fixed
 41 x 41 matrix S, built once by filtering the identity with scipy (bit-identical to the
-fixture's operators). Every stage is rounded to 8 decimals, as the official code does
-(fixture README 4.3 and surprises 2, 3):
+operators NAVSIM ships). Every stage is rounded to 8 decimals, as the official code does,
+and the jerk window is NAVSIM's even window of 8:
 
     lon_acc = S41(ax),  lat_acc = S41(ay)
     jerk    = J41(S8(hypot(ax, ay))),  lon_jerk = J41(S8(ax))       (S8: EVEN window 8)

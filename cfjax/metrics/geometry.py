@@ -86,12 +86,27 @@ def points_in_polygons(
     the edge's bounding box). Padded vertices contribute no edges. Per-edge terms are
     computed once per polygon; the per-(point, edge) work is one fused integer reduction.
     """
+    parity, boundary = points_in_rings(points, vertices, vertex_mask)
+    return parity & ~boundary
+
+
+def points_in_rings(
+    points: Float[Array, "... N 2"],
+    vertices: Float[Array, "... P V 2"],
+    vertex_mask: Bool[Array, "... P V"],
+) -> tuple[Bool[Array, "... N P"], Bool[Array, "... N P"]]:
+    """(odd number of +x-ray crossings, the point lies on the ring) for every (point, ring).
+
+    The two halves of `points_in_polygons`, kept apart so that rings can be combined into
+    objects with holes and several parts: a point is strictly inside an object iff its
+    crossing parities XOR to 1 over the object's rings and it lies on none of them.
+    """
     e = {k: v[..., None, :, :] for k, v in polygon_edges(vertices, vertex_mask).items()}
     px, py = points[..., :, None, None, 0], points[..., :, None, None, 1]
     crossing, on_edge = _crossings(px, py, e)  # (..., N, P, V)
     # V < 2**16 edges per ring: the low bits count crossings, the high bits boundary hits.
     total = jnp.sum(crossing.astype(jnp.int32) + on_edge.astype(jnp.int32) * 65536, axis=-1)
-    return (total % 2 == 1) & (total < 65536)
+    return total % 2 == 1, total >= 65536
 
 
 def points_in_polygons_bits(

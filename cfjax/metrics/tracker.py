@@ -1,6 +1,6 @@
 """NAVSIM v1.1's simulation of a submitted trajectory: interpolation, LQR tracker, bicycle.
 
-Pipeline (fixture README section 4.1 / 4.2, REFERENCE.md section 7):
+Pipeline:
     8 rear-axle poses --compose_poses--> 9 knots (current state + 8 poses)
     --linear / angular interpolation--> 41 proposal states at 0.1 s
     --profile fit (once)--> velocity and curvature profiles (40 each)
@@ -39,7 +39,7 @@ _LINEAR_COLUMNS = (0, 1, 3, 4, 5, 6, 7)
 
 @dataclasses.dataclass(frozen=True)
 class TrackerParams:
-    """LQR tracker constants; the defaults are NAVSIM v1.1's (fixture README 4.0).
+    """LQR tracker constants; the defaults are NAVSIM v1.1's.
 
     `true_jerk_penalty` switches the velocity fit's regulariser from NAVSIM's ridge on the
     accelerations (the benchmark's behaviour) to nuPlan's first-difference operator.
@@ -131,7 +131,7 @@ def interpolate_proposal(
     knot_times: Float[Array, "... 9"] | None = None,
     query_times: Float[Array, "... 41"] | None = None,
 ) -> Float[Array, "... 41 11"]:
-    """8 rear-axle-frame poses -> 41 proposal states in the global frame (README 4.1).
+    """8 rear-axle-frame poses -> 41 proposal states in the global frame.
 
     Knot 0 is the full current state, knots 1..8 the global poses with velocity, acceleration
     and steering 0. x, y, vx, vy, ax, ay and the steering angle are linear in time; the
@@ -171,7 +171,7 @@ def _velocity_regulariser(params: TrackerParams) -> np.ndarray:
     """R^T R (40 x 40, float64) of the velocity fit over x = [v0, a_0 .. a_38].
 
     NAVSIM's batch code builds R (38 x 40) with R[r, 1 + r] = -1 and one +1 at R[37, 39]: a
-    ridge on a_0 .. a_36 plus (a_38 - a_37)^2 (fixture README 5.1). The corrected variant is
+    ridge on a_0 .. a_36 plus (a_38 - a_37)^2 (NAVSIM's off-by-one). The corrected variant is
     the first difference a_{r+1} - a_r for r = 0 .. 37.
     """
     n = NUM_STATES - 1
@@ -210,7 +210,7 @@ def _velocity_operator(params: TrackerParams) -> np.ndarray:
 def fit_profiles(
     proposal_states: Float[Array, "... 41 11"], params: TrackerParams = TrackerParams()
 ) -> tuple[Float[Array, "... 40"], Float[Array, "... 40"]]:
-    """Regularised least-squares velocity and curvature profiles (README 4.2).
+    """Regularised least-squares velocity and curvature profiles.
 
     Velocity: d_i ~ dt (cos psi_i, sin psi_i) (v0 + dt sum_{j<i} a_j), solve
     (A^T A + jerk_penalty R^T R) x = A^T d; A^T A is constant (`_velocity_operator`).

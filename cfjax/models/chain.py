@@ -1,7 +1,7 @@
 """The Chain: latent-autoregressive trajectory decoders with DrivoR-style refinement.
 
-One AR decoder (release `decoders/decoder_traj/ar.py::AutoregressiveTrajectoryDecoder`,
-REFERENCE.md section 2, fixture README section 1) turns K mode tokens h (B, K, D) into K
+One AR decoder (release `decoders/decoder_traj/ar.py::AutoregressiveTrajectoryDecoder`)
+turns K mode tokens h (B, K, D) into K
 proposals (B, K, P, 3). For t = 0 .. P-1, from s = (0, 0, 0) and v = v0:
 
     q   = h + MLP_t(sincos(t)) + StateEmbed(stop_gradient(s))
@@ -15,11 +15,14 @@ projected once, outside the scan. With a bfloat16 compute dtype the latent h, q 
 attention run in bfloat16, while the kinematic state (s, v) and the controls u stay in
 float32: the rollout integrates P steps and would accumulate bfloat16 rounding.
 
-The multi-stage `Chain` (release `TrajectoryDecoder` without its diffusion decoder,
-fixture README section 7): tokens = ego_token + init_feature (K learned queries);
-proposal_list[0] = AR_0(tokens); a `ref_num`-layer refiner runs on the tokens (not on the
-proposals) and proposal_list[i+1] = AR_{i+1}(refiner layer i output). Every AR decoder
-restarts from s = 0, v0.
+The multi-stage `Chain` (release `TrajectoryDecoder` without its diffusion decoder):
+tokens = ego_token + init_feature (K learned queries); proposal_list[0] = AR_0(tokens); a
+`ref_num`-layer refiner runs on the tokens (not on the proposals) and
+proposal_list[i+1] = AR_{i+1}(refiner layer i output). Every AR decoder restarts from s = 0,
+v0. The refiner layers and the AR decoders are each one module with stacked parameters
+(`layers.stack_layers`): the refiner is a `lax.scan` over its layers, and since no AR decoder
+feeds another, the S = ref_num + 1 decoders run at once, vmapped over their weights and
+inputs.
 """
 
 from __future__ import annotations
@@ -47,14 +50,17 @@ from cfjax.models.layers import (
     gelu,
     layer_norm,
     linear,
+    map_layers,
+    scan_layers,
     sincos_embedding,
     split_key,
+    stack_layers,
 )
 
 
 @dataclasses.dataclass(frozen=True)
 class ChainConfig:
-    """Sizes and options of the Chain (defaults: the release's stage-2 YAML, REFERENCE.md 2).
+    """Sizes and options of the Chain (defaults: the release's stage-2 YAML).
 
     num_heads: AR cross-attention heads (`tf_num_head`, unset in the YAML -> 8).
     refiner_num_heads: heads of the DrivoR refiner (`refiner_num_heads`, 1 in the YAML).
@@ -305,14 +311,14 @@ class Chain(nnx.Module):
         self.init_feature = nnx.Param(
             jax.random.normal(rngs.params(), (config.num_modes, config.d_model))
         )
-        self.trajectory_transformer = nnx.List(
-            [
-                TransformerBlock(config.d_model, config.refiner_num_heads, dtype=dtype, rngs=rngs)
-                for _ in range(config.num_refiner_layers)
-            ]
+        # stacked (num_refiner_layers, ...) and (num_refiner_layers + 1, ...) parameters;
+        # no refiner (None) when num_refiner_layers is 0
+        d, heads, n = config.d_model, config.refiner_num_heads, config.num_refiner_layers
+        self.trajectory_transformer = stack_layers(
+            lambda r: TransformerBlock(d, heads, dtype=dtype, rngs=r), n, rngs
         )
-        self.ar_decoders = nnx.List(
-            [ARDecoder(config, rngs=rngs) for _ in range(config.num_refiner_layers + 1)]
+        self.ar_decoders = stack_layers(
+            lambda r: ARDecoder(config, rngs=r), config.num_refiner_layers + 1, rngs
         )
 
     def __call__(
@@ -335,20 +341,28 @@ class Chain(nnx.Module):
         if ego_token.ndim == 2:
             ego_token = ego_token[:, None]
         mode_tokens = cast(ego_token, self.dtype) + cast(self.init_feature[...], self.dtype)[None]
-        keys = split_key(dropout_key, len(self.ar_decoders))
-        stages = [self.ar_decoders[0](mode_tokens, scene, ego_status, scene_mask, keys[0])]
-        tokens, refined = mode_tokens, []
-        # Stages have their own weights and run one after the other: a short Python loop.
-        for layer, decoder, key in zip(
-            self.trajectory_transformer, self.ar_decoders[1:], keys[1:], strict=True
-        ):
+
+        def refine(layer, tokens, _):
             tokens = layer(tokens, scene, scene_mask)
-            refined.append(tokens)
-            stages.append(decoder(tokens, scene, ego_status, scene_mask, key))
-        empty = jnp.zeros((0,) + mode_tokens.shape, mode_tokens.dtype)
+            return tokens, tokens
+
+        _, refined = scan_layers(self.trajectory_transformer, refine, mode_tokens)
+        if refined is None:
+            refined = jnp.zeros((0,) + mode_tokens.shape, mode_tokens.dtype)
+        # AR_0 reads the mode tokens, AR_{i+1} the output of refiner layer i
+        stage_tokens = jnp.concatenate([mode_tokens[None], refined], axis=0)
+        num_stages = self.config.num_refiner_layers + 1
+        keys = None if dropout_key is None else jax.random.split(dropout_key, num_stages)
+
+        def decode(decoder, inputs):
+            tokens, key = inputs
+            out = decoder(tokens, scene, ego_status, scene_mask, key)
+            return out.poses, out.controls
+
+        poses, controls = map_layers(self.ar_decoders, decode, (stage_tokens, keys))
         return ChainOutput(
-            proposal_list=jnp.stack([s.poses for s in stages]),
-            controls_list=jnp.stack([s.controls for s in stages]),
+            proposal_list=poses,
+            controls_list=controls,
             mode_tokens=mode_tokens,
-            refiner_tokens=jnp.stack(refined) if refined else empty,
+            refiner_tokens=refined,
         )

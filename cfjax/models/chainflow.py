@@ -9,8 +9,10 @@
 
 The Flow's context is the frozen VLM hidden states (the paper) or, for Table 3's "Chain + DiT"
 row, the BEV scene tokens themselves. Without the Flow (stage I, "Chain only") the candidates
-are the proposals. Public entry points are pure functions of (graphdef, state, batch):
-`plan`, `stage_one_loss`, `stage_two_loss`.
+are the proposals. Planning is the pure function `plan(graphdef, state, batch)` (or
+`plan_module` on a module); the training losses over this module live in
+`cfjax.training.objectives`, and `cfjax.models.convert.load_chainflow` loads the release's
+weights.
 
 Mixed precision: `ChainFlowConfig.dtype = "bfloat16"` runs the activations and matmuls of
 the encoder, Chain, Flow and scorer in bfloat16 over float32 parameters (so the optimiser
@@ -34,6 +36,7 @@ from cfjax.models.chain import Chain, ChainConfig, ChainOutput
 from cfjax.models.encoder import EgoEncoder, EncoderConfig, SceneEncoder, stage_one_trainable
 from cfjax.models.flow import Flow, FlowConfig, FlowContext
 from cfjax.models.layers import check_compute_dtype, compute_dtype
+from cfjax.models.layers import count_params as count_params  # cf.count_params, one copy
 from cfjax.models.scorer import Scorer, ScorerConfig, ScorerOutput
 from cfjax.validation import check_arrays, check_finite, is_concrete
 
@@ -227,9 +230,9 @@ class ChainFlow(nnx.Module):
     ) -> PlanOutput:
         """Everything after the image encoder, from precomputed scene tokens.
 
-        This is the release's `TrajectoryDecoder` + `ScoreDecoder` glue (fixture README
-        section 7): ego token, Chain proposals, N DDIM steps of the Flow from `noise` (needed
-        iff the model has a Flow), scorer on the candidates, argmax. `plan_module` calls it
+        This is the release's `TrajectoryDecoder` + `ScoreDecoder` glue: ego token, Chain
+        proposals, N DDIM steps of the Flow from `noise` (needed iff the model has a Flow),
+        scorer on the candidates, argmax. `plan_module` calls it
         after encoding the batch; tests and users with cached scene tokens call it directly.
         With `max_steps`, `num_steps` may be a traced int32 in 1..max_steps (one compilation
         for every N, forward only; see `diffusion.ddim_sample`).
@@ -361,7 +364,3 @@ def trainable_filter(config: ChainFlowConfig, stage: int):
     if stage == 1 and config.encoder_pretrained:
         return stage_one_trainable
     return nnx.Param
-
-
-def count_params(module: nnx.Module) -> int:
-    return sum(int(x.size) for x in jax.tree.leaves(nnx.state(module, nnx.Param)))

@@ -1,6 +1,6 @@
 """Load a whole official ChainFlow-VLA state_dict into a `ChainFlow`.
 
-The release's model-level names (fixture README section 7) and where they go:
+The release's model-level names and where they go:
 
     hist_encoding.*                                  -> ChainFlow.ego_encoder
     trajectory_decoder.init_feature.weight           -> ChainFlow.chain.init_feature
@@ -29,7 +29,7 @@ from cfjax.models import torch_convert as tc
 from cfjax.models.chain import ChainConfig
 from cfjax.models.chainflow import ChainFlow, ChainFlowConfig
 from cfjax.models.encoder import EncoderConfig, SceneEncoder
-from cfjax.models.flow import FlowConfig, flow_from_state_dict, official_param_count
+from cfjax.models.flow import FlowConfig
 from cfjax.models.scorer import ScorerConfig, SelectionWeights
 
 # Groups of a model-level state_dict, in the order `load_chainflow` loads them.
@@ -59,7 +59,7 @@ def config_from_official(
     if cfg.get("diffusion_type", "ddim") != "ddim":
         raise ValueError(f"only the DDIM Flow is supported, got {cfg['diffusion_type']!r}")
     d = int(cfg["tf_d_model"])
-    heads = cfg.get("tf_num_head") or 8  # unset in the release YAML -> 8 (README section 1)
+    heads = cfg.get("tf_num_head") or 8  # the release's YAML leaves it unset: torch's default 8
     refiner_heads = int(cfg.get("refiner_num_heads", 1))
     chain = ChainConfig(
         d_model=d,
@@ -70,7 +70,7 @@ def config_from_official(
         num_refiner_layers=int(cfg["ref_num"]),
         refiner_num_heads=refiner_heads,
         dt=float(cfg.get("ar_bicycle_dt", 0.5)),
-        dropout_rate=float(cfg.get("tf_dropout") or 0.1),  # unset or 0 means 0.1 (README 1)
+        dropout_rate=float(cfg.get("tf_dropout") or 0.1),  # the release reads unset or 0 as 0.1
     )
     mode_heads = cfg.get("scorer_mode_cross_attn_heads")
     scorer = ScorerConfig(
@@ -133,7 +133,7 @@ def load_chainflow(
     tc.load_chain(model.chain, chain_sd, CHAIN_PREFIX)
     tc.load_scorer(model.scorer, sd, SCORER_PREFIX)
     if config.use_flow:
-        model.flow = flow_from_state_dict(sd, config.flow, prefix=FLOW_PREFIX, strict=strict)
+        model.flow = tc.load_flow(sd, config.flow, prefix=FLOW_PREFIX, strict=strict)
     elif any(k.startswith(FLOW_PREFIX) for k in sd):
         raise ValueError("load_chainflow: the state_dict has a DiT but config.use_flow is False")
     if strict:
@@ -163,4 +163,4 @@ def official_heads_param_count(state_dict: Mapping[str, Any]) -> int:
     sd = tc.model_state_dict(state_dict)
     groups = (EGO_PREFIX, CHAIN_PREFIX, SCORER_PREFIX)
     others = {k: v for k, v in sd.items() if k.startswith(groups) and not k.startswith(FLOW_PREFIX)}
-    return official_param_count(others) + official_param_count(sd, FLOW_PREFIX)
+    return tc.official_param_count(others) + tc.official_param_count(sd, FLOW_PREFIX)

@@ -1,6 +1,6 @@
 """Scene encoder (ViT with register tokens + LoRA) and ego-status encoder.
 
-The release (REFERENCE.md section 2) uses a DINOv2 ViT-S/14 with 4 registers, LoRA rank 32
+The release uses a DINOv2 ViT-S/14 with 4 registers, LoRA rank 32
 on q and v, and 16 learnable scene tokens per camera that are prepended to the ViT input
 and read back from its output, then projected 384 -> 256. Here the same structure is built
 at any size, over camera images or BEV rasters (any channel count, patch size
@@ -25,7 +25,6 @@ Training stages: the ViT weights (module attribute `backbone`) are the pretraine
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -36,12 +35,14 @@ from cfjax.kinematics.datatypes import EGO_STATUS_DIM
 from cfjax.models.layers import (
     MLP,
     TORCH_KERNEL_INIT,
-    at_least_f32,
+    attention,
     cast,
     check_compute_dtype,
     compute_dtype,
     layer_norm,
     linear,
+    scan_layers,
+    stack_layers,
 )
 
 # The ViT weights that a pretrained checkpoint provides, frozen in stage I except LoRA.
@@ -128,11 +129,7 @@ class ViTAttention(nnx.Module):
             v = v + self.lora_v(x)
         head = self.width // self.num_heads
         q, k, v = (t.reshape(t.shape[:-1] + (self.num_heads, head)) for t in (q, k, v))
-        # softmax in at least float32, then the weights back in the compute dtype
-        logits = at_least_f32(jnp.einsum("nqhd,nkhd->nhqk", q, k) / math.sqrt(head))
-        weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-        out = jnp.einsum("nhqk,nkhd->nqhd", weights, v)
-        return self.proj(out.reshape(x.shape))
+        return self.proj(attention(q, k, v).reshape(x.shape))
 
 
 class ViTBlock(nnx.Module):
@@ -168,7 +165,8 @@ class ViTBackbone(nnx.Module):
         self.cls_token = nnx.Param(init(rngs.params(), (1, 1, w)))
         self.register_tokens = nnx.Param(init(rngs.params(), (1, config.num_registers, w)))
         self.pos_embed = nnx.Param(init(rngs.params(), (1, 1 + gh * gw, w)))
-        self.blocks = nnx.List([ViTBlock(config, rngs=rngs) for _ in range(config.depth)])
+        # stacked (depth, ...) parameters: one block is traced, scanned `depth` times
+        self.blocks = stack_layers(lambda r: ViTBlock(config, rngs=r), config.depth, rngs)
         self.norm = layer_norm(w, eps=config.ln_eps, dtype=dtype, rngs=rngs)
 
     def patchify(self, images: Float[Array, "N H W C"]) -> Float[Array, "N n PPC"]:
@@ -192,8 +190,7 @@ class ViTBackbone(nnx.Module):
         registers = cast(self.register_tokens[...], dtype)
         registers = jnp.broadcast_to(registers, (n, self.config.num_registers, w))
         x = jnp.concatenate([cast(prefix, dtype), cls, registers, patches], axis=1)
-        for block in self.blocks:
-            x = block(x)
+        x, _ = scan_layers(self.blocks, lambda block, x, _: (block(x), None), x)
         return self.norm(x)
 
 

@@ -1,8 +1,8 @@
 """The Flow: a residual DiT that denoises per-mode corrections to the Chain's proposals.
 
-Denoiser (official release; REFERENCE.md section 3), for one sample with timestep t, ego status
-e (11,), VLM hidden states H (L, H_vlm) with validity mask m (L,), and per mode k a noisy
-residual z_k (P, 3):
+Denoiser (the official release's `DiffusionTrajectoryDecoder`), for one sample with timestep
+t, ego status e (11,), VLM hidden states H (L, H_vlm) with validity mask m (L,), and per mode
+k a noisy residual z_k (P, 3):
 
     c      = TimeMLP(sinus(t)) + EgoMLP(e[3:11])                       condition (D,)
     V      = Linear(H_vlm -> D)(H);   vbar = masked mean of V over L   VLM tokens (L, D), (D,)
@@ -21,7 +21,8 @@ sequence: self-attention and FFN run over all 2P tokens, cross-attention over th
 Unlike the release, the VLM padding mask is honoured in the mean-pool and in cross-attention
 (`honour_vlm_mask`; off reproduces the release). The VLM keys and values depend only on the
 sample, so `encode_context` projects them once per sample and block; `denoise` reuses them for
-all K modes (vmapped) and all N denoising steps (scanned).
+all K modes (vmapped) and all N denoising steps (scanned). The blocks' parameters are stacked
+on a leading block axis and applied with one `lax.scan` (`layers.scan_layers`).
 
 With a bfloat16 compute dtype (`FlowConfig.dtype`) the tokens, modulations, context and matmuls
 run in bfloat16 over float32 parameters; the LayerNorm / RMSNorm statistics, the softmax and
@@ -32,25 +33,33 @@ arithmetic (`cfjax.diffusion`) and the losses stay in float32.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx, struct
 from jaxtyping import Array, Bool, Float, Int
 
 from cfjax import diffusion
 from cfjax.kinematics.datatypes import EGO_STATUS_DIM
-from cfjax.models.layers import at_least_f32, cast, check_compute_dtype, compute_dtype
+from cfjax.models.layers import (
+    at_least_f32,
+    attention,
+    cast,
+    check_compute_dtype,
+    compute_dtype,
+    gelu,
+    map_layers,
+    scan_layers,
+    sincos_embedding,
+    stack_layers,
+)
 from cfjax.validation import check_arrays, check_dataclass
 
 EGO_FEATURE_START = 3  # the DiT's ego condition is ego_status[3:11] (velocity, accel, command)
 DIT_NORM_EPS = 1e-6  # DiT LayerNorms (no affine parameters) and q/k RMSNorms
 AFFINE_NORM_EPS = 1e-5  # every affine LayerNorm (torch default)
-_MASKED = -1e30  # logit of a padded VLM token: exp underflows to exactly 0 against any valid one
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,19 +154,6 @@ class FlowConfig:
 # ----------------------------------------------------------------------------- embeddings
 
 
-def timestep_sinusoid(t: Int[Array, "..."], dim: int, max_period: float = 10000.0) -> Array:
-    """sinus(t) = [sin(t f_0 .. t f_{h-1}), cos(t f_0 ..)], f_i = exp(-ln(max_period) i / h).
-
-    h = dim / 2; sines first, then cosines. t is the integer timestep; t f is formed in float32
-    as the release does. Shape (..., dim).
-    """
-    half = dim // 2
-    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
-    t32 = jnp.asarray(t).astype(jnp.float32)
-    angle = t32[..., None] * freqs.reshape((1,) * t32.ndim + (-1,))
-    return jnp.concatenate([jnp.sin(angle), jnp.cos(angle)], axis=-1)
-
-
 def rope_inv_freq(head_dim: int, base: float = 10000.0) -> Float[Array, " half"]:
     """RoPE inverse frequencies base^(-2i / head_dim), i = 0 .. head_dim/2 - 1 (float32)."""
     exponent = jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim
@@ -171,14 +167,14 @@ def rope_tables(num_positions: int, head_dim: int) -> tuple[Array, Array]:
     return jnp.cos(angle), jnp.sin(angle)
 
 
-def apply_rope(x: Float[Array, "H N hd"], cos: Array, sin: Array) -> Float[Array, "H N hd"]:
+def apply_rope(x: Float[Array, "N H hd"], cos: Array, sin: Array) -> Float[Array, "N H hd"]:
     """Rotate-half (GPT-NeoX) RoPE: x cos + rotate_half(x) sin, rotate_half([a, b]) = [-b, a].
 
-    Computed in at least float32 (the tables' dtype), returned in x's dtype.
+    cos / sin (N, hd) are per position, shared by the H heads. Computed in at least float32
+    (the tables' dtype), returned in x's dtype.
     """
     a, b = jnp.split(x, 2, axis=-1)
-    lift = (1,) * (x.ndim - cos.ndim)
-    cos, sin = cos.reshape(lift + cos.shape), sin.reshape(lift + sin.shape)
+    cos, sin = cos[:, None], sin[:, None]
     return (x * cos + jnp.concatenate([-b, a], axis=-1) * sin).astype(x.dtype)
 
 
@@ -197,10 +193,6 @@ def _modulate(x: Array, shift: Array, scale: Array) -> Array:
     return _layer_norm(x) * (1.0 + scale.reshape(lift + scale.shape)) + shift.reshape(
         lift + shift.shape
     )
-
-
-def _gelu(x: Array) -> Array:
-    return jax.nn.gelu(x, approximate=False)  # torch.nn.GELU is exact (erf)
 
 
 def _affine_norm(features: int, rngs: nnx.Rngs, dtype: jnp.dtype | None = None) -> nnx.LayerNorm:
@@ -248,40 +240,36 @@ class DiTAttention(nnx.Module):
         self.k_norm = HeadRMSNorm(self.head_dim)
         self.to_out = nnx.Linear(d_model, d_model, dtype=dtype, rngs=rngs)
 
-    def _heads(self, x: Float[Array, "N D"]) -> Float[Array, "H N hd"]:
+    def _heads(self, x: Float[Array, "... N D"]) -> Float[Array, "... N H hd"]:
         # head h takes the contiguous features h*hd .. (h+1)*hd - 1
-        return x.reshape(x.shape[0], self.num_heads, self.head_dim).transpose(1, 0, 2)
+        return x.reshape(x.shape[:-1] + (self.num_heads, self.head_dim))
 
     def project_kv(
-        self, context: Float[Array, "L D"]
-    ) -> tuple[Float[Array, "H L hd"], Float[Array, "H L hd"]]:
+        self, context: Float[Array, "... L D"]
+    ) -> tuple[Float[Array, "... L H hd"], Float[Array, "... L H hd"]]:
         """Keys (RMS-normed, not rotated) and values of a context sequence."""
         return self.k_norm(self._heads(self.to_k(context))), self._heads(self.to_v(context))
 
     def __call__(
         self,
         x: Float[Array, "N D"],
-        keys: Float[Array, "H L hd"] | None = None,
-        values: Float[Array, "H L hd"] | None = None,
+        keys: Float[Array, "L H hd"] | None = None,
+        values: Float[Array, "L H hd"] | None = None,
         mask: Bool[Array, " L"] | None = None,
     ) -> Float[Array, "N D"]:
         """Self-attention over x (keys None: q and k rotated) or cross-attention to given
-        projected keys/values (only q rotated). `mask` marks valid keys."""
+        projected keys/values (only q rotated). `mask` marks valid keys; with none valid
+        the attention contributes nothing."""
         n = x.shape[0]
         cos, sin = rope_tables(n, self.head_dim)
         q = apply_rope(self.q_norm(self._heads(self.to_q(x))), cos, sin)
         if keys is None:
             keys, values = self.project_kv(x)
             keys = apply_rope(keys, cos, sin)
-        # softmax in at least float32, then the weights back in the compute dtype
-        logits = at_least_f32(jnp.einsum("hnd,hld->hnl", q, keys) / math.sqrt(self.head_dim))
+        out = attention(q.astype(values.dtype), keys, values, mask)
         if mask is not None:
-            logits = jnp.where(mask[None, None], logits, jnp.asarray(_MASKED, logits.dtype))
-        weights = jax.nn.softmax(logits, axis=-1).astype(values.dtype)
-        out = jnp.einsum("hnl,hld->hnd", weights, values)
-        if mask is not None:
-            out = out * jnp.any(mask).astype(out.dtype)  # no valid token: no contribution
-        return self.to_out(out.transpose(1, 0, 2).reshape(n, -1))
+            out = out * jnp.any(mask).astype(out.dtype)
+        return self.to_out(out.reshape(n, -1))
 
 
 class DiTBlock(nnx.Module):
@@ -314,8 +302,8 @@ class DiTBlock(nnx.Module):
         self,
         x: Float[Array, "N D"],
         mod: Float[Array, "9 D"],
-        keys: Float[Array, "H L hd"],
-        values: Float[Array, "H L hd"],
+        keys: Float[Array, "L H hd"],
+        values: Float[Array, "L H hd"],
         mask: Bool[Array, " L"] | None,
         num_queries: int,
     ) -> Float[Array, "N D"]:
@@ -325,7 +313,7 @@ class DiTBlock(nnx.Module):
         head = x[:num_queries]
         head = head + mod[5] * self.cross_attn(_modulate(head, mod[3], mod[4]), keys, values, mask)
         x = jnp.concatenate([head, x[num_queries:]], axis=0)
-        return x + mod[8] * self.ffn_out(_gelu(self.ffn_in(_modulate(x, mod[6], mod[7]))))
+        return x + mod[8] * self.ffn_out(gelu(self.ffn_in(_modulate(x, mod[6], mod[7]))))
 
 
 class ProposalEncoder(nnx.Module):
@@ -352,32 +340,33 @@ class FlowContext:
     """The VLM context of a batch, projected once and shared by all modes and steps.
 
     Attributes:
-      keys: per block, cross-attention keys (B, H, L, hd), RMS-normed (keys are not rotated).
-      values: per block, cross-attention values (B, H, L, hd).
+      keys: cross-attention keys of every block (NB, B, L, H, hd), RMS-normed (keys are not
+        rotated); `keys[i]` is block i's.
+      values: cross-attention values of every block (NB, B, L, H, hd).
       pooled: (B, D) mean of the projected VLM tokens over the valid ones.
       mask: (B, L) True for a valid VLM token (all True when the mask is not honoured).
     """
 
-    keys: tuple[Float[Array, "B H L hd"], ...]
-    values: tuple[Float[Array, "B H L hd"], ...]
+    keys: Float[Array, "NB B L H hd"]
+    values: Float[Array, "NB B L H hd"]
     pooled: Float[Array, "B D"]
     mask: Bool[Array, "B L"]
 
     def validate(self) -> FlowContext:
-        """Dtypes and shapes (B, L, H, hd shared by every block), finite when concrete."""
-        if len(self.keys) != len(self.values) or not self.keys:
-            raise ValueError(
-                f"FlowContext.keys / values: got {len(self.keys)} / {len(self.values)} blocks, "
-                "wanted the same number >= 1"
-            )
-        kv = Float[Array, "B H L hd"]
-        fields = {
-            "pooled": (self.pooled, Float[Array, "B D"]),
-            "mask": (self.mask, Bool[Array, "B L"]),
-        }
-        for i, (k, v) in enumerate(zip(self.keys, self.values)):
-            fields[f"keys[{i}]"], fields[f"values[{i}]"] = (k, kv), (v, kv)
-        check_arrays("FlowContext", fields)
+        """Dtypes and shapes (NB, B, L, H, hd shared by keys and values, NB >= 1), finite when
+        concrete."""
+        kv = Float[Array, "NB B L H hd"]
+        check_arrays(
+            "FlowContext",
+            {
+                "keys": (self.keys, kv),
+                "values": (self.values, kv),
+                "pooled": (self.pooled, Float[Array, "B D"]),
+                "mask": (self.mask, Bool[Array, "B L"]),
+            },
+        )
+        if self.keys.shape[0] < 1:
+            raise ValueError("FlowContext.keys: got 0 blocks, wanted >= 1")
         return self
 
 
@@ -435,11 +424,11 @@ class Flow(nnx.Module):
         self.action_fc2 = dense(d, d)
         self.position_embedding = nnx.Param(_embed_init(rngs.params(), (cfg.num_poses, d)))
         self.fusion = dense(2 * d, d)
-        self.blocks = nnx.List(
-            [
-                DiTBlock(d, cfg.num_heads, cfg.d_ffn, dtype=dtype, rngs=rngs)
-                for _ in range(cfg.num_blocks)
-            ]
+        # (num_blocks, ...) stacked parameters: one block is traced, scanned num_blocks times
+        self.blocks = stack_layers(
+            lambda r: DiTBlock(d, cfg.num_heads, cfg.d_ffn, dtype=dtype, rngs=r),
+            cfg.num_blocks,
+            rngs,
         )
         self.final_adaln = dense(d, 2 * d, kernel_init=_zeros)
         self.output = dense(d, 3, kernel_init=_zeros)
@@ -454,10 +443,10 @@ class Flow(nnx.Module):
     ) -> Float[Array, "B D"]:
         """c = TimeMLP(sinus(t)) + EgoMLP(ego_status[3:11]); EgoMLP is fc1, GELU, LN, fc2."""
         _check_last(ego_status, EGO_STATUS_DIM, "ego_status")
-        sin_t = timestep_sinusoid(t, self.config.d_model)
-        time_c = self.time_fc2(_gelu(self.time_fc1(sin_t)))
+        sin_t = sincos_embedding(t, self.config.d_model)
+        time_c = self.time_fc2(gelu(self.time_fc1(sin_t)))
         ego = ego_status[..., EGO_FEATURE_START:]
-        return time_c + self.ego_fc2(self.ego_norm(_gelu(self.ego_fc1(ego))))
+        return time_c + self.ego_fc2(self.ego_norm(gelu(self.ego_fc1(ego))))
 
     def encode_context(
         self,
@@ -487,10 +476,8 @@ class Flow(nnx.Module):
         weight = mask.astype(tokens32.dtype)[..., None]
         pooled = jnp.sum(tokens32 * weight, 1) / jnp.maximum(jnp.sum(weight, 1), 1.0)
         pooled = pooled.astype(tokens.dtype)
-        kv = [jax.vmap(blk.cross_attn.project_kv)(tokens) for blk in self.blocks]
-        return FlowContext(
-            keys=tuple(k for k, _ in kv), values=tuple(v for _, v in kv), pooled=pooled, mask=mask
-        )
+        keys, values = map_layers(self.blocks, lambda blk, _: blk.cross_attn.project_kv(tokens))
+        return FlowContext(keys=keys, values=values, pooled=pooled, mask=mask)
 
     # -- the denoiser ---------------------------------------------------------------------
 
@@ -525,23 +512,15 @@ class Flow(nnx.Module):
         dtype = self.dtype
         position = cast(self.position_embedding[:num_poses], dtype)
 
-        def block_call(blk, x, mod, k, v, mask_b):
-            if not cfg.remat:
-                return blk(x, mod, k, v, mask_b, num_poses)
-            # Rebuild the block inside the checkpointed function from its (graphdef, state),
-            # so nothing outside the rematerialised trace is touched.
-            graphdef, params = nnx.split(blk)
-
-            def pure(params, x, mod, k, v, mask_b):
-                return nnx.merge(graphdef, params)(x, mod, k, v, mask_b, num_poses)
-
-            return jax.checkpoint(pure)(params, x, mod, k, v, mask_b)
-
-        def per_sample(z_b, t_b, ego_b, ctx_b, mask_b, prop_b):
+        def per_sample(z_b, t_b, ego_b, keys_b, values_b, pooled_b, mask_b, prop_b):
             cond = self.condition(t_b, ego_b)
-            mods = [blk.modulation(cond) for blk in self.blocks]
+            mods = map_layers(self.blocks, lambda blk, _: blk.modulation(cond))
             shift, scale = jnp.split(self.final_adaln(jax.nn.silu(cond)), 2)
-            sin_t = timestep_sinusoid(t_b, cfg.d_model)
+            sin_t = sincos_embedding(t_b, cfg.d_model)
+
+            def block(blk, x, layer_inputs):
+                mod, k, v = layer_inputs
+                return blk(x, mod, k, v, mask_b, num_poses), None
 
             def per_mode(z_k, prop_k):
                 action = self.action_proj(z_k)
@@ -549,19 +528,22 @@ class Flow(nnx.Module):
                 joint = jnp.concatenate([action, sin_k], -1)
                 tok = self.action_fc2(jax.nn.silu(self.action_fc1(joint)))
                 tok = tok + position
-                pooled = jnp.broadcast_to(ctx_b.pooled, tok.shape)
+                pooled = jnp.broadcast_to(pooled_b, tok.shape)
                 x = self.fusion(jnp.concatenate([tok, pooled], -1))
                 if prop_k is not None:
                     types = cast(self.token_type_embed[...], dtype)
                     p_tok = self.proposal_encoder(prop_k) + position
                     x = jnp.concatenate([x + types[0:1], p_tok + types[1:2]], axis=0)
-                for blk, mod, k, v in zip(self.blocks, mods, ctx_b.keys, ctx_b.values):
-                    x = block_call(blk, x, mod, k, v, mask_b)
+                x, _ = scan_layers(self.blocks, block, x, (mods, keys_b, values_b), remat=cfg.remat)
                 return self.output(_modulate(x[:num_poses], shift, scale))
 
             return jax.vmap(per_mode)(z_b, prop_b)
 
-        return at_least_f32(jax.vmap(per_sample)(noisy, t, ego_status, context, mask, proposals))
+        # the context's keys / values are (NB, B, ...): sample axis 1
+        out = jax.vmap(per_sample, in_axes=(0, 0, 0, 1, 1, 0, 0, 0))(
+            noisy, t, ego_status, context.keys, context.values, context.pooled, mask, proposals
+        )
+        return at_least_f32(out)
 
     def __call__(
         self,
@@ -675,129 +657,3 @@ class Flow(nnx.Module):
 def _check_last(x: Array, size: int, name: str) -> None:
     if x.shape[-1] != size:
         raise ValueError(f"{name}: got shape {x.shape}, wanted last dimension {size}")
-
-
-def count_params(module: nnx.Module) -> int:
-    """Number of trainable parameters (nnx.Param entries)."""
-    return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(nnx.state(module, nnx.Param)))
-
-
-# ----------------------------------------------------------------------------- torch weights
-
-_INV_FREQ = "rotary_embedder.inv_freq"
-
-
-def _official_names(config: FlowConfig) -> dict[str, tuple[tuple, str]]:
-    """torch state_dict name -> (attribute path in `Flow`, kind).
-
-    kind: "linear_w" (torch (out, in) -> kernel (in, out)), "copy", "norm_w" (LayerNorm scale).
-    """
-    names: dict[str, tuple[tuple, str]] = {}
-
-    def linear(torch_name, path, bias=True):
-        names[f"{torch_name}.weight"] = (path + ("kernel",), "linear_w")
-        if bias:
-            names[f"{torch_name}.bias"] = (path + ("bias",), "copy")
-
-    def norm(torch_name, path):
-        names[f"{torch_name}.weight"] = (path + ("scale",), "copy")
-        names[f"{torch_name}.bias"] = (path + ("bias",), "copy")
-
-    linear("action_encoder.action_proj", ("action_proj",))
-    linear("action_encoder.fc1", ("action_fc1",))
-    linear("action_encoder.fc2", ("action_fc2",))
-    linear("traj_output_proj", ("output",))
-    linear("vlm_feature_encoder", ("vlm_proj",))
-    linear("init_fusion_projector", ("fusion",))
-    linear("time_embed.1", ("time_fc1",))
-    linear("time_embed.3", ("time_fc2",))
-    linear("ego_status_encoder.fc1", ("ego_fc1",))
-    norm("ego_status_encoder.norm", ("ego_norm",))
-    linear("ego_status_encoder.fc2", ("ego_fc2",))
-    names["position_embedding.weight"] = (("position_embedding",), "copy")
-    for i in range(config.num_blocks):
-        blk = ("blocks", i)
-        linear(f"blocks.{i}.adaLN_modulation.1", blk + ("adaln",))
-        for attn in ("self_attn", "cross_attn"):
-            for proj in ("to_q", "to_k", "to_v"):
-                linear(f"blocks.{i}.{attn}.{proj}", blk + (attn, proj), bias=False)
-            for qk in ("q_norm", "k_norm"):
-                names[f"blocks.{i}.{attn}.{qk}.weight"] = (blk + (attn, qk, "scale"), "copy")
-            linear(f"blocks.{i}.{attn}.to_out.0", blk + (attn, "to_out"))
-        linear(f"blocks.{i}.ffn.0", blk + ("ffn_in",))
-        linear(f"blocks.{i}.ffn.2", blk + ("ffn_out",))
-    linear("final_adaLN.1", ("final_adaln",))
-    if config.use_proposal_tokens:
-        names["ar_proposal_token_type_embed"] = (("token_type_embed",), "copy")
-        enc = ("proposal_encoder",)
-        names["ar_proposal_encoder.waypoint_embed"] = (enc + ("waypoint_embed",), "waypoint")
-        linear("ar_proposal_encoder.proposal_proj", enc + ("proj",))
-        norm("ar_proposal_encoder.mlp.0", enc + ("mlp_norm",))
-        linear("ar_proposal_encoder.mlp.1", enc + ("mlp_in",))
-        linear("ar_proposal_encoder.mlp.3", enc + ("mlp_out",))
-        norm("ar_proposal_encoder.out_norm", enc + ("out_norm",))
-    return names
-
-
-def _variable(module: nnx.Module, path: tuple) -> nnx.Variable:
-    node: Any = module
-    for part in path:
-        node = node[part] if isinstance(part, int) else getattr(node, part)
-    return node
-
-
-def flow_from_state_dict(
-    state_dict: Mapping[str, Any],
-    config: FlowConfig,
-    *,
-    prefix: str = "",
-    strict: bool = True,
-) -> Flow:
-    """A `Flow` holding the official `DiffusionTrajectoryDecoder` weights.
-
-    Args:
-      state_dict: torch names -> arrays (NumPy or torch tensors converted with `.numpy()`),
-        e.g. a fixture's `param/` entries or a checkpoint's
-        `..._chainflow_vla_model.trajectory_decoder.diffusion_decoder.` entries.
-      config: must match the checkpoint (`FlowConfig.from_official` builds it from the
-        release's config). Shapes are checked name by name.
-      prefix: stripped from every name; names without it are ignored.
-      strict: raise on names the Flow does not use (besides the RoPE buffer) and on
-        missing ones.
-    """
-    entries = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
-    flow = nnx.eval_shape(lambda: Flow(config, rngs=nnx.Rngs(0)))  # no init work: all replaced
-    names = _official_names(config)
-    missing = sorted(set(names) - set(entries))
-    unexpected = sorted(set(entries) - set(names) - {_INV_FREQ})
-    if missing or (strict and unexpected):
-        raise ValueError(
-            f"flow_from_state_dict: missing {missing[:8]}{'...' if len(missing) > 8 else ''}, "
-            f"unexpected {unexpected[:8]}{'...' if len(unexpected) > 8 else ''}"
-        )
-    if _INV_FREQ in entries:
-        got = np.asarray(entries[_INV_FREQ], np.float32)
-        want = np.asarray(rope_inv_freq(config.head_dim))
-        if got.shape != want.shape or not np.allclose(got, want, rtol=1e-6):
-            raise ValueError(f"{_INV_FREQ}: checkpoint RoPE frequencies differ from 10000^(-2i/hd)")
-    for name, (path, kind) in names.items():
-        value = np.asarray(entries[name], np.float32)
-        if kind == "linear_w":
-            value = value.T
-        elif kind == "waypoint":
-            value = value.reshape(value.shape[-2:])  # (1, P, D) -> (P, D)
-        var = _variable(flow, path)
-        want = var.get_value()
-        if want.shape != value.shape:
-            raise ValueError(f"{prefix}{name}: got shape {value.shape}, wanted {want.shape}")
-        var.set_value(jnp.asarray(value, want.dtype))
-    return flow
-
-
-def official_param_count(state_dict: Mapping[str, Any], prefix: str = "") -> int:
-    """Parameter count of an official state_dict (the RoPE buffer is not a parameter)."""
-    return sum(
-        int(np.prod(np.shape(v)))
-        for k, v in state_dict.items()
-        if k.startswith(prefix) and k[len(prefix) :] != _INV_FREQ
-    )

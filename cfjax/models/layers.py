@@ -1,10 +1,12 @@
 """Shared building blocks with PyTorch-compatible numerics and parameter layouts.
 
-Conventions (fixture README, "Naming conventions"):
+Conventions (the parameter layouts of the official PyTorch modules):
 - `nnx.Linear` kernels are (in, out): the transpose of a torch `Linear.weight` (out, in).
 - `MultiheadAttention` keeps torch's packed input projection: one (D, 3D) kernel whose
   columns are [W_q | W_k | W_v]; head h uses features h*D/H ... (h+1)*D/H - 1; the softmax
   scale is 1/sqrt(D/H).
+- Attention runs on `jax.nn.dot_product_attention` (XLA or cuDNN chooses the kernel); the
+  projections around it keep torch's layouts.
 - GELU is exact (erf), as `torch.nn.GELU()`; `jax.nn.gelu` defaults to the tanh form.
 - Affine LayerNorms use eps 1e-5 (torch default) and the two-pass variance.
 - `GRUCell` follows torch's gate order (r, z, n) and keeps both bias vectors.
@@ -18,15 +20,22 @@ the x64 parity tests). Parameters are always created in float32. With a lower-pr
 dtype (bfloat16) the softmax and LayerNorm statistics still run in at least float32
 (`at_least_f32`; nnx.LayerNorm computes its mean and variance in float32 by itself).
 Configs name the dtype as a string (`COMPUTE_DTYPES`); `compute_dtype` maps it to nnx's.
+
+Identical layers (DiT blocks, AR decoders, refiner / scorer / ViT layers) are built once with
+their parameters stacked on a leading layer axis (`stack_layers`) and applied with one
+`lax.scan` (`scan_layers`) or `vmap` (`map_layers`), so XLA compiles one layer, not L copies.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
+from jax import lax
 from jaxtyping import Array, Bool, Float
 
 TORCH_LN_EPS = 1e-5
@@ -58,7 +67,9 @@ def cast(x: Array, dtype: jnp.dtype | None) -> Array:
 
 def at_least_f32(x: Array) -> Array:
     """x promoted to at least float32 (bfloat16 -> float32; float32 / float64 unchanged), for
-    numerically sensitive work: softmax, normalisation statistics, kinematics, losses."""
+    numerically sensitive work: softmax, normalisation statistics, kinematics, losses, the
+    diffusion arithmetic. Accepts anything `jnp.asarray` does."""
+    x = jnp.asarray(x)
     return x.astype(jnp.promote_types(x.dtype, jnp.float32))
 
 
@@ -80,6 +91,53 @@ def split_key(key: jax.Array | None, num: int) -> list[jax.Array | None]:
     if key is None:
         return [None] * num
     return list(jax.random.split(key, num))
+
+
+def attention(
+    query: Float[Array, "*B T H hd"],
+    keys: Float[Array, "*B S H hd"],
+    values: Float[Array, "*B S H hd"],
+    mask: Bool[Array, "*B S"] | None = None,
+    dropout_rate: float = 0.0,
+    dropout_key: jax.Array | None = None,
+) -> Float[Array, "*B T H hd"]:
+    """softmax(q k^T / sqrt(hd)) v per head, keys where `mask` is False left out.
+
+    `jax.nn.dot_product_attention` (implementation None: XLA, or cuDNN flash attention on
+    GPU where the shapes allow); the logits and the softmax run in at least float32, the
+    weights go back to the values' dtype. Leading batch axes `*B` (none, one or more) are
+    shared by query, keys, values and mask. A query whose keys are all masked gets the mean
+    of the values (uniform weights), as torch's masked softmax with a finite fill.
+
+    Two cases form the weights explicitly instead, since `dot_product_attention` cannot do
+    them: dropout (`dropout_key` given and `dropout_rate` > 0, training), which drops
+    attention weights as torch's `MultiheadAttention` does; and float64 inputs (the x64
+    parity and gradient tests), whose softmax `dot_product_attention` would run in float32.
+    """
+    batch = query.shape[:-3]
+    if keys.shape[:-3] != batch or values.shape != keys.shape:
+        raise ValueError(
+            f"attention: query {query.shape}, keys {keys.shape}, values {values.shape}: wanted "
+            "(*B, T, H, hd), (*B, S, H, hd), (*B, S, H, hd) with the same *B"
+        )
+    if mask is not None and mask.shape != keys.shape[:-2]:
+        raise ValueError(f"attention: mask {mask.shape}, wanted {keys.shape[:-2]} (*B, S)")
+    drop = dropout_key is not None and dropout_rate > 0.0
+    if drop or jnp.dtype(query.dtype) == jnp.float64:
+        scale = 1.0 / math.sqrt(query.shape[-1])
+        logits = at_least_f32(jnp.einsum("...qhd,...khd->...hqk", query, keys) * scale)
+        if mask is not None:
+            logits = jnp.where(mask[..., None, None, :], logits, jnp.finfo(logits.dtype).min)
+        weights = jax.nn.softmax(logits, axis=-1).astype(values.dtype)
+        weights = dropout(weights, dropout_rate, dropout_key)
+        return jnp.einsum("...hqk,...khd->...qhd", weights, values)
+    # dot_product_attention takes (B, T, H, hd) or (T, H, hd): fold the batch axes into one
+    flat = (-1,) if batch else ()
+    q, k, v = (a.reshape(flat + a.shape[-3:]) for a in (query, keys, values))
+    if mask is not None:  # (B, 1, 1, S): the same keys for every head and query
+        mask = mask.reshape(flat + (1, 1, mask.shape[-1]))
+    out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=None)
+    return out.reshape(query.shape[:-1] + (values.shape[-1],))
 
 
 # torch's default Linear init, U(+-1/sqrt(fan_in)) for the kernel. Uniform draws are also far
@@ -222,14 +280,7 @@ class MultiheadAttention(nnx.Module):
     ) -> Float[Array, "*B Q D"]:
         """Attention of `query` over projected keys / values; `mask` True = attend."""
         q = self._project(query, 0)
-        scale = 1.0 / math.sqrt(self.d_model // self.num_heads)
-        # softmax in at least float32, then the weights back in the compute dtype
-        logits = at_least_f32(jnp.einsum("...qhd,...khd->...hqk", q, keys) * scale)
-        if mask is not None:
-            logits = jnp.where(mask[..., None, None, :], logits, jnp.finfo(logits.dtype).min)
-        weights = jax.nn.softmax(logits, axis=-1).astype(values.dtype)
-        weights = dropout(weights, self.dropout_rate, dropout_key)
-        out = jnp.einsum("...hqk,...khd->...qhd", weights, values)
+        out = attention(q, keys, values, mask, self.dropout_rate, dropout_key)
         return self.out_proj(out.reshape(out.shape[:-2] + (self.d_model,)))
 
     def __call__(
@@ -317,8 +368,7 @@ class TransformerBlock(nnx.Module):
 
 def count_params(module: nnx.Module) -> int:
     """Number of scalars in the module's `nnx.Param` variables (LoRA weights included)."""
-    state = nnx.state(module, nnx.Param)
-    return int(sum(x.size for x in jax.tree.leaves(state)))
+    return int(sum(x.size for x in jax.tree.leaves(nnx.state(module, nnx.Param))))
 
 
 def jit_init(factory):
@@ -330,3 +380,68 @@ def jit_init(factory):
     graphdef, _ = nnx.split(nnx.eval_shape(factory))
     state = jax.jit(lambda: nnx.split(factory())[1])()
     return nnx.merge(graphdef, state)
+
+
+# ----------------------------------------------------------------------------- stacked layers
+
+
+def stack_layers(factory: Callable[[nnx.Rngs], nnx.Module], num: int, rngs: nnx.Rngs):
+    """`num` layers `factory(rngs)` as one module whose parameters carry a leading layer axis
+    (num, ...); each layer draws its own initial values. None when `num` is 0."""
+    if num == 0:
+        return None
+
+    @nnx.split_rngs(splits=num)
+    @nnx.vmap(in_axes=(0,), out_axes=0, axis_size=num)
+    def make(rngs):
+        return factory(rngs)
+
+    return make(rngs)
+
+
+def num_layers(stack) -> int:
+    """Length of the layer axis of a `stack_layers` module (0 for None)."""
+    if stack is None:
+        return 0
+    return int(jax.tree.leaves(nnx.state(stack))[0].shape[0])
+
+
+def layer_at(stack: nnx.Module, index: int) -> nnx.Module:
+    """Layer `index` of a `stack_layers` module, as a module of its own (a copy)."""
+    graphdef, state = nnx.split(stack)
+    return nnx.merge(graphdef, jax.tree.map(lambda a: a[index], state))
+
+
+def scan_layers(
+    stack: nnx.Module | None,
+    body: Callable[[nnx.Module, Any, Any], tuple[Any, Any]],
+    carry,
+    xs=None,
+    *,
+    remat: bool = False,
+):
+    """`lax.scan` of carry, y = body(layer_i, carry, xs_i) over the layers of a
+    `stack_layers` module, in order; returns (carry, ys stacked on a leading layer axis).
+
+    remat: rematerialise each layer in the backward pass (`jax.checkpoint` of the body):
+    its activations are recomputed instead of stored. With no layers (None) the carry is
+    returned unchanged and ys is None.
+    """
+    if stack is None:
+        return carry, None
+    graphdef, state = nnx.split(stack)
+
+    def step(carry, inputs):
+        params, x = inputs
+        return body(nnx.merge(graphdef, params), carry, x)
+
+    if remat:
+        step = jax.checkpoint(step)
+    return lax.scan(step, carry, (state, xs))
+
+
+def map_layers(stack: nnx.Module, fn: Callable[[nnx.Module, Any], Any], xs=None):
+    """`vmap` of fn(layer_i, xs_i) over the layers of a `stack_layers` module: every layer on
+    its own inputs at once (for layers that do not feed each other)."""
+    graphdef, state = nnx.split(stack)
+    return jax.vmap(lambda params, x: fn(nnx.merge(graphdef, params), x))(state, xs)

@@ -1,4 +1,4 @@
-"""Training losses of ChainFlow-VLA (REFERENCE.md section 5, fixture README section 6).
+"""Training losses of ChainFlow-VLA: trajectory, diversity, scorer and diffusion terms.
 
 B batch, K modes, P poses, S Chain stages; trajectories are (x [m], y [m], heading [rad]).
 

@@ -1,7 +1,6 @@
 """The scorer: six PDM sub-score heads over the candidate proposals, and the selection rule.
 
-Release `decoders/decoder_score/score.py::ScoreDecoder` (REFERENCE.md section 4, fixture
-README sections 4-5):
+Release `decoders/decoder_score/score.py::ScoreDecoder`:
 
     e      = Linear(d_ffn -> D)(ReLU(Linear(3P -> d_ffn)(flatten(stop_gradient(Y)))))
     x      = TransformerBlock^L(e, scene)           (self-attn over modes, cross to scene)
@@ -37,6 +36,8 @@ from cfjax.models.layers import (
     compute_dtype,
     layer_norm,
     linear,
+    scan_layers,
+    stack_layers,
 )
 
 # Head order of the release (`pred_score.*`), also the order of `ScorerOutput.logits`.
@@ -65,7 +66,7 @@ class SelectionWeights:
 
 @dataclasses.dataclass(frozen=True)
 class ScorerConfig:
-    """Scorer sizes and options (defaults: the release's stage-2 YAML, REFERENCE.md 4).
+    """Scorer sizes and options (defaults: the release's stage-2 YAML).
 
     num_heads: attention heads of the transformer layers (`refiner_num_heads`).
     num_layers: `scorer_ref_num`.
@@ -163,11 +164,11 @@ class Scorer(nnx.Module):
         dtype = compute_dtype(config.dtype)
         relu = jax.nn.relu
         self.pos_embed = MLP(3 * config.num_poses, f, d, activation=relu, dtype=dtype, rngs=rngs)
-        self.score_transformer = nnx.List(
-            [
-                TransformerBlock(d, config.num_heads, dtype=dtype, rngs=rngs)
-                for _ in range(config.num_layers)
-            ]
+        # stacked (num_layers, ...) parameters, scanned; None when num_layers is 0
+        self.score_transformer = stack_layers(
+            lambda r: TransformerBlock(d, config.num_heads, dtype=dtype, rngs=r),
+            config.num_layers,
+            rngs,
         )
         self.heads = nnx.Dict(
             {name: MLP(d, f, 1, activation=relu, dtype=dtype, rngs=rngs) for name in HEAD_NAMES}
@@ -182,9 +183,10 @@ class Scorer(nnx.Module):
         )
 
     def _transformer(self, x, context, mask):
-        for layer in self.score_transformer:
-            x = layer(x, context, mask)
-        return x
+        def layer(block, x, _):
+            return block(x, context, mask), None
+
+        return scan_layers(self.score_transformer, layer, x)[0]
 
     def __call__(
         self,

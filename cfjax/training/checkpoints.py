@@ -1,23 +1,30 @@
-"""Checkpoints with orbax's CheckpointManager.
+"""Checkpoints with orbax's CheckpointManager: named trees, asynchronous saves, checked resume.
 
-Items per step: `train_state` (params, frozen state, optimiser state, step), `params` (the
-inference weights: trainable + frozen, what `plan` needs), `data` (the data iterator's state,
-JSON), `config` (the run's config, JSON), `layout` (key paths, shapes and dtypes of both
-pytrees) and `checksums` (a content checksum of every array leaf and of the JSON items).
-Saving is synchronous, and orbax writes each step to a temporary folder renamed on
-completion, so a SIGKILL never leaves a half-written step that looks final.
+Items per step:
 
-Pytrees are stored as flat {leaf_00000: array, ...} dicts plus their key paths in JSON: this
-survives any container types (nnx.State, optax states) and lets a restore check that the
-structure it expects is the one on disk, naming the first path that differs.
+- `train_state`: the TrainState as nested dicts named by its key paths,
+  `{"step", "params": {...}, "frozen": {...}, "opt_state": {"0": {"count", "mu": {...},
+  "nu": {...}}, ...}}`, the names of `nnx.State.to_pure_dict` (an optax state by its tuple
+  positions and field names). Orbax checks this structure on restore and a reader sees which
+  array is which. The weights are stored once: the inference weights are `params` + `frozen`.
+- `data` (the data iterator's state), `config` (what determines the stage), both JSON;
+- `checksums`: a 32-bit content checksum of every array leaf, by key path, and a sha256 of
+  each JSON item.
 
-Resume rules (`restore_latest`): a step written for another model (key paths, shapes or
-dtypes differ) or another config raises `CheckpointMismatchError` at once, since falling back
-to an older step of the same run cannot help. Only a step that cannot be read (I/O error,
-missing or truncated files, a checksum that does not match, non-finite values) falls back to
-the previous one; the unreadable step is moved to `<run>/unreadable/<step>-<utc>`, out of the
-manager's folder, so training continues past it and saves that step again. Steps written
-before checksums existed are restored unverified (their finiteness is still checked).
+Saving is asynchronous: `save` returns once the arrays are on the host, orbax's threads write
+them to a temporary folder that is renamed on completion (a SIGKILL never leaves a half-written
+step that looks final), and a save in flight is waited for before the next save, before its
+validation metrics are recorded, before a restore and at `close` (`loop.run_stage` closes in a
+`finally`, so also when training raised). A write error, raised by the thread, is reported at
+that wait, naming the step.
+
+Resume rules (`restore_latest`): a step written for another model (key paths, shapes or dtypes
+differ, e.g. after the model's layers were stacked) or another config raises
+`CheckpointMismatchError` at once, naming the first differing key path or field, since falling
+back to an older step of the same run cannot help. Only a step that cannot be read (I/O
+error, missing or truncated files, a checksum that does not match, non-finite values) falls
+back to the previous one; the unreadable step is moved to `<run>/unreadable/<step>-<utc>`, out
+of the manager's folder, so training continues past it and saves that step again.
 
 Saving checks first that every leaf is finite (a NaN update is never saved) and turns a full
 disk into one `CheckpointWriteError` line naming the folder and its free space, with the
@@ -49,6 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from flax import nnx
 from jax.experimental import multihost_utils
 from orbax.checkpoint import checkpoint_managers as cm
 
@@ -57,8 +65,9 @@ from cfjax.training import state as st
 BEST_METRIC = "val_pdms"
 VALIDATION_FILE = "validation.json"
 UNREADABLE_FOLDER = "unreadable"
-CHECKSUM_FORMAT = 1
-_ITEMS = ("train_state", "params", "data", "config", "layout", "checksums")
+CHECKPOINT_FOLDER = "checkpoints"
+CHECKSUM_FORMAT = 2  # 1: per-leaf list of the flat leaf_NNNNN layout; 2: by key path
+_JSON_ITEMS = ("data", "config", "checksums")
 
 
 class RunFolderExistsError(FileExistsError):
@@ -77,38 +86,92 @@ class CheckpointWriteError(OSError):
     """A checkpoint could not be written (e.g. the disk is full); the previous ones are kept."""
 
 
-# --- Pytree <-> flat dicts -------------------------------------------------------------------
+# --- Pytrees <-> named nested dicts -----------------------------------------------------------
+
+Names = tuple[str, ...]
 
 
-def _flatten(tree) -> tuple[dict[str, Any], list[str]]:
-    leaves_with_path, _ = jax.tree_util.tree_flatten_with_path(tree)
-    flat = {f"leaf_{i:05d}": leaf for i, (_, leaf) in enumerate(leaves_with_path)}
-    paths = [jax.tree_util.keystr(p) for p, _ in leaves_with_path]
-    return flat, paths
+def _key_name(key: Any) -> str:
+    for attr in ("key", "name", "idx"):  # DictKey / FlattenedIndexKey, GetAttrKey, SequenceKey
+        if hasattr(key, attr):
+            return str(getattr(key, attr))
+    return str(key)
 
 
-def _unflatten(abstract, flat: dict[str, Any]):
-    treedef = jax.tree.structure(abstract)
-    return jax.tree.unflatten(treedef, [flat[f"leaf_{i:05d}"] for i in range(len(flat))])
+def _path(names: Names) -> str:
+    return "/".join(names)
 
 
-def _abstract_like(tree):
-    def one(x):
-        sharding = getattr(x, "sharding", None)
-        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
+def named_leaves(tree: Any) -> list[tuple[Names, Any]]:
+    """[(key-path names, leaf)] in `jax.tree.leaves` order.
 
-    return jax.tree.map(one, tree)
+    An nnx.Variable is named like its module path, without a trailing "value", as
+    `nnx.State.to_pure_dict` names it; sequence positions become "0", "1", ...
+    """
+    nodes, _ = jax.tree_util.tree_flatten_with_path(
+        tree, is_leaf=lambda x: isinstance(x, nnx.Variable)
+    )
+    out = []
+    for path, node in nodes:
+        names = tuple(_key_name(k) for k in path)
+        leaves = jax.tree.leaves(node) if isinstance(node, nnx.Variable) else [node]
+        out += [(names, leaf) for leaf in leaves]
+    return out
 
 
-def _arrays(tree) -> list[list]:
-    """[[shape, dtype], ...] of the leaves, as stored in the layout item."""
+def to_named(tree: Any) -> dict:
+    """The pytree as nested dicts keyed by its key-path names (what `train_state` stores)."""
+    return _nest(named_leaves(tree))
 
-    def one(x) -> list:
-        if not hasattr(x, "dtype"):
-            x = np.asarray(x)
-        return [list(x.shape), str(x.dtype)]
 
-    return [one(x) for x in jax.tree.leaves(tree)]
+def _nest(pairs: Sequence[tuple[Names, Any]]) -> dict:
+    """Nested dicts of [(names, leaf)]."""
+    nested: dict = {}
+    for names, leaf in pairs:
+        node = nested
+        for name in names[:-1]:
+            node = node.setdefault(name, {})
+        if not isinstance(node, dict) or names[-1] in node:
+            raise ValueError(f"two leaves of the tree are named {_path(names)!r}")
+        node[names[-1]] = leaf
+    return nested
+
+
+def _flat(nested: Any, prefix: Names = ()) -> dict[Names, Any]:
+    """{names: leaf} of nested dicts (a restored item or its metadata tree)."""
+    if not isinstance(nested, dict):
+        return {prefix: nested}
+    out: dict[Names, Any] = {}
+    for key, value in nested.items():
+        out.update(_flat(value, prefix + (str(key),)))
+    return out
+
+
+def from_named(like: Any, nested: dict) -> Any:
+    """Inverse of `to_named`: the leaves of `nested` in the structure of `like`."""
+    flat = _flat(nested)
+    leaves = [flat[names] for names, _ in named_leaves(like)]
+    return jax.tree.unflatten(jax.tree.structure(like), leaves)
+
+
+def _target(leaf: Any) -> jax.ShapeDtypeStruct:
+    """What orbax restores `leaf` as: its shape, dtype and sharding (default: device 0)."""
+    sharding = getattr(leaf, "sharding", None)
+    if sharding is None:
+        sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)
+
+
+def _common(a: Names, b: Names) -> int:
+    """Length of the common prefix of two key paths."""
+    n = 0
+    while n < min(len(a), len(b)) and a[n] == b[n]:
+        n += 1
+    return n
+
+
+def _describe(shape: Sequence[int], dtype: Any) -> str:
+    return f"{jnp.dtype(dtype) if not isinstance(dtype, str) else dtype}{list(shape)}"
 
 
 # --- Content checksum and finiteness ------------------------------------------------------------
@@ -202,11 +265,7 @@ def digest(tree) -> tuple[np.ndarray, np.ndarray]:
     Every process must call it (multi-process runs add the partial sums with one all-gather).
     """
     leaves = jax.tree.leaves(tree)
-    # The inference params item holds the same arrays as the train state: hash each once.
-    memo: dict[int, tuple[np.ndarray, bool]] = {}
-    parts = [
-        memo[id(x)] if id(x) in memo else memo.setdefault(id(x), _leaf_partials(x)) for x in leaves
-    ]
+    parts = [_leaf_partials(x) for x in leaves]
     sums = np.array([p[0] for p in parts], np.uint64).reshape(-1, len(_SEEDS))
     finite = np.array([p[1] for p in parts], np.bool_)
     if jax.process_count() > 1 and leaves:
@@ -341,12 +400,20 @@ class Restored:
     metrics: dict[str, float] | None = None
 
 
+_RETRAIN = (
+    "The model's parameter tree changed since this checkpoint was written (e.g. its layers are "
+    "now stacked, or a module was added or renamed): retrain (--overwrite, or a new run "
+    "folder), or load it with the cfjax version that wrote it."
+)
+
+
 class Checkpointer:
     """Wraps `ocp.CheckpointManager` with cfjax's items, retention, checks and resume rules.
 
     `cleanup_tmp=True` removes temporary folders of interrupted saves when the manager opens;
     only the process that is about to write should ask for it (never a reader looking at a
-    folder another process is writing).
+    folder another process is writing). Use it as a context manager, or call `close`, so that
+    a save in flight is waited for.
     """
 
     def __init__(self, directory: str | pathlib.Path, keep: int = 3, cleanup_tmp: bool = False):
@@ -355,13 +422,27 @@ class Checkpointer:
         self.directory = pathlib.Path(directory).absolute()
         options = ocp.CheckpointManagerOptions(
             preservation_policy=_LatestAndRecordedBest(keep, self),
-            enable_async_checkpointing=False,
+            enable_async_checkpointing=True,
             create=True,
             cleanup_tmp_directories=cleanup_tmp,
         )
-        self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
+        handlers = {"train_state": ocp.PyTreeCheckpointHandler()}
+        handlers.update({name: ocp.JsonCheckpointHandler() for name in _JSON_ITEMS})
+        self.manager = ocp.CheckpointManager(
+            self.directory, options=options, item_handlers=handlers
+        )
+        self._pending: int | None = None  # the step whose save is in flight
+        self._held: _HeldThreadErrors | None = None
+
+    def __enter__(self) -> Checkpointer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def steps(self) -> list[int]:
+        """The steps on disk (a save in flight is waited for)."""
+        self.wait_until_finished()
         return sorted(self.manager.all_steps())
 
     # --- Validation metrics recorded beside the steps ------------------------------------------
@@ -395,7 +476,7 @@ class Checkpointer:
 
     def record_metrics(self, step: int, metrics: dict[str, float]) -> None:
         """Record validation `metrics` of the saved `step` (for `best_step` and retention)."""
-        if step not in self.manager.all_steps():
+        if step not in self.steps():
             raise ValueError(f"no checkpoint of step {step} in {self.directory} to record for")
         record = self.recorded_metrics()
         record[step] = {k: float(v) for k, v in metrics.items()}
@@ -424,8 +505,9 @@ class Checkpointer:
 
     def describe_newest(self) -> str:
         """One phrase naming the newest checkpoint actually on disk, for error messages."""
+        self.wait_until_finished()
         self.manager.reload()
-        steps = self.steps()
+        steps = sorted(self.manager.all_steps())
         if not steps:
             return f"no checkpoint has been saved in {self.directory}"
         return (
@@ -436,83 +518,97 @@ class Checkpointer:
         self,
         step: int,
         train_state: Any,
-        params: Any,
         data_state: dict | None,
         config: dict,
         metrics: dict[str, float] | None = None,
     ) -> None:
-        """Save `step`, after checking that every array leaf is finite.
+        """Start saving `step`, after checking that every array leaf is finite.
 
-        Raises `st.NonFiniteStateError` (nothing written) naming the first non-finite leaf of
-        `train_state` (parameters or optimiser state), and `CheckpointWriteError` on a full
-        disk (the partial step removed, the previous steps kept). `metrics` are recorded as
-        validation metrics of the step (`record_metrics`).
+        Returns once the arrays are copied to the host; the files are written in the
+        background (`wait_until_finished`). A save still in flight is waited for first.
+        Raises `st.NonFiniteStateError` (nothing written) naming the first non-finite leaf
+        (parameters or optimiser state), and `CheckpointWriteError` on a full disk (the
+        partial step removed, the previous steps kept), here or at the wait. `metrics` are
+        recorded as validation metrics of the step (`record_metrics`, which waits).
         """
+        self.wait_until_finished()
         # One pass over the host copy of each shard gives both the finiteness check and the
         # checksums.
-        sums, finite = digest((train_state, params))
-        _, state_paths = _flatten(train_state)
-        _, param_paths = _flatten(params)
+        leaves = named_leaves(train_state)
+        sums, finite = digest(train_state)
         if not finite.all():
-            first = int(np.argmin(finite))
-            where = (state_paths + [f"params{p}" for p in param_paths])[first]
+            where = _path(leaves[int(np.argmin(finite))][0])
             raise st.NonFiniteStateError(
                 f"non-finite values in the train state at step {step} (first: {where}); "
                 f"this step is not saved, {self.describe_newest()}. Lower the learning rate or "
                 "check the data, then resume from that checkpoint (--resume)."
             )
-        n_state = len(state_paths)
         data_state = _normalise(data_state or {})
         config = _normalise(config)
-        flat_state, _ = _flatten(train_state)
-        flat_params, _ = _flatten(params)
         checksums = {
             "format": CHECKSUM_FORMAT,
-            "train_state": sums[:n_state].tolist(),
-            "params": sums[n_state:].tolist(),
+            "train_state": {_path(n): s.tolist() for (n, _), s in zip(leaves, sums)},
             "data": _json_digest(data_state),
             "config": _json_digest(config),
         }
-        layout = {
-            "train_state": state_paths,
-            "params": param_paths,
-            "train_state_arrays": _arrays(train_state),
-            "params_arrays": _arrays(params),
-        }
         self._forget_metrics(step)  # a stale record of a step moved aside earlier
-        with _HeldThreadErrors() as held:
-            try:
-                self.manager.save(
-                    step,
-                    args=ocp.args.Composite(
-                        train_state=ocp.args.StandardSave(flat_state),
-                        params=ocp.args.StandardSave(flat_params),
-                        data=ocp.args.JsonSave(data_state),
-                        config=ocp.args.JsonSave(config),
-                        layout=ocp.args.JsonSave(layout),
-                        checksums=ocp.args.JsonSave(checksums),
-                    ),
-                    force=True,
-                )
-                self.manager.wait_until_finished()
-            except Exception as err:
-                if not _is_disk_full(err):
-                    raise
-                self._discard_partial(step)
-                held.drop()
-                free = shutil.disk_usage(self.directory).free
-                raise CheckpointWriteError(
-                    errno.ENOSPC,
-                    f"no space left on device writing checkpoint step {step} to "
-                    f"{self.directory} ({_bytes(free)} free); the partial step was removed "
-                    f"and {self.describe_newest()}. Free some space, then resume (--resume).",
-                ) from None
+        self._held = _HeldThreadErrors().__enter__()
+        self._pending = step
+        try:
+            self.manager.save(
+                step,
+                args=ocp.args.Composite(
+                    train_state=ocp.args.PyTreeSave(to_named(train_state)),
+                    data=ocp.args.JsonSave(data_state),
+                    config=ocp.args.JsonSave(config),
+                    checksums=ocp.args.JsonSave(checksums),
+                ),
+                force=True,
+            )
+        except Exception as err:  # noqa: BLE001 - orbax / tensorstore raise bare Exceptions
+            self._failed(err)
         if metrics:
             self.record_metrics(step, metrics)
 
+    def wait_until_finished(self) -> None:
+        """Wait for the save in flight, if any; a write error is raised here (a full disk as
+        one `CheckpointWriteError` line, the partial step removed)."""
+        if self._pending is None:
+            return
+        try:
+            self.manager.wait_until_finished()
+        except Exception as err:  # noqa: BLE001
+            self._failed(err)
+        self._pending = None
+        self._held, held = None, self._held
+        if held is not None:
+            held.__exit__()
+
+    def _failed(self, err: Exception) -> None:
+        """Handle an error of the save of `self._pending`: re-raise it, a full disk as
+        `CheckpointWriteError` with the partial step removed."""
+        step, self._pending = self._pending, None
+        self._held, held = None, self._held
+        try:
+            if not _is_disk_full(err):
+                raise err
+            self._discard_partial(step)
+            if held is not None:
+                held.drop()
+            free = shutil.disk_usage(self.directory).free
+            raise CheckpointWriteError(
+                errno.ENOSPC,
+                f"no space left on device writing checkpoint step {step} to {self.directory} "
+                f"({_bytes(free)} free); the partial step was removed and "
+                f"{self.describe_newest()}. Free some space, then resume (--resume).",
+            ) from None
+        finally:
+            if held is not None:
+                held.__exit__()
+
     def _discard_partial(self, step: int) -> None:
-        # Orbax writes on background threads even for a synchronous save, and a failed save
-        # returns before they end: let them finish (or fail) before removing their folder.
+        # A failed save returns before orbax's writer threads end: let them finish (or fail)
+        # before removing their folder.
         try:
             self.manager.wait_until_finished()
         except Exception:  # noqa: BLE001 - the first error is the one reported
@@ -532,58 +628,96 @@ class Checkpointer:
         return (self.directory / str(step) / item).is_dir()
 
     def _read_json_items(self, step: int) -> dict[str, Any]:
-        names = ["layout", "data", "config"] + (
-            ["checksums"] if self._has_item(step, "checksums") else []
-        )
+        names = [n for n in _JSON_ITEMS if n != "checksums" or self._has_item(step, n)]
         out = self.manager.restore(
             step, args=ocp.args.Composite(**{n: ocp.args.JsonRestore() for n in names})
         )
         return {n: out[n] for n in names}
 
-    def _check_layout(self, step: int, layout: dict, item: str, abstract: Any) -> None:
-        expected = _flatten(abstract)[1]
-        on_disk = layout[item]
+    def _stored_arrays(self, step: int) -> dict[Names, Any]:
+        """{names: orbax array metadata (shape, dtype)} of the `train_state` item on disk."""
+        metadata = self.manager.item_metadata(step)["train_state"]
+        tree = getattr(metadata, "tree", metadata)
+        if not isinstance(tree, dict):
+            raise UnreadableCheckpointError("the train_state item has no readable metadata")
+        return _flat(tree)
+
+    def _check_tree(
+        self, step: int, on_disk: dict[Names, Any], expected: list[tuple[Names, Any]], what: str
+    ) -> None:
+        """Raise `CheckpointMismatchError` naming the first key path, shape or dtype of
+        `expected` ([(names, abstract leaf)], stored under `what`) that differs on disk."""
         where = self.directory / str(step)
-        fix = (
-            "The model or its configuration changed since this run was saved: resume with the "
-            "same settings, pass --overwrite to start over, or use a new run folder."
-        )
-        if on_disk != expected:
-            first = next(
-                (f"{a!r} on disk vs {b!r} expected" for a, b in zip(on_disk, expected) if a != b),
-                f"{len(on_disk)} leaves on disk vs {len(expected)} expected",
+        if on_disk and all(n[0].startswith("leaf_") for n in on_disk):
+            raise CheckpointMismatchError(
+                f"{where} was written by an older cfjax (a flat leaf_NNNNN layout without key "
+                "paths), which this version cannot map onto the model: retrain (--overwrite, or "
+                "a new run folder), or load it with the cfjax version that wrote it."
             )
-            raise CheckpointMismatchError(f"{where}: {item} layout differs: {first}. {fix}")
-        arrays = layout.get(f"{item}_arrays")
-        if arrays is None:  # written before shapes were stored
-            return
-        for path, (shape, dtype), want in zip(expected, arrays, _arrays(abstract)):
-            if [shape, dtype] != want:
+        wanted = dict(expected)
+        missing = next((n for n, _ in expected if n not in on_disk), None)
+        extras = [n for n in on_disk if n not in wanted]
+        # The stored path nearest the missing one (longest common prefix) says most, e.g.
+        # blocks/0/kernel on disk for blocks/kernel in a model whose layers were stacked.
+        extra = max(extras, key=lambda n: _common(n, missing or ()), default=None)
+        if missing is not None or extra is not None:
+            parts = []
+            if missing is not None:
+                leaf = wanted[missing]
+                parts.append(
+                    f"the model has {what}{_path(missing)} ({_describe(leaf.shape, leaf.dtype)}), "
+                    "absent from the checkpoint"
+                )
+            if extra is not None:
+                meta = on_disk[extra]
+                parts.append(
+                    f"the checkpoint has {what}{_path(extra)} "
+                    f"({_describe(meta.shape, meta.dtype)}), absent from the model"
+                )
+            raise CheckpointMismatchError(
+                f"{where}: the checkpoint's key paths differ from the model's ({len(on_disk)} "
+                f"arrays on disk, {len(wanted)} in the model): {'; '.join(parts)}. {_RETRAIN}"
+            )
+        for names, leaf in expected:
+            meta = on_disk[names]
+            stored = _describe(meta.shape, meta.dtype)
+            if stored != _describe(leaf.shape, leaf.dtype):
                 raise CheckpointMismatchError(
-                    f"{where}: {item}{path} is {dtype}{shape} on disk but the model expects "
-                    f"{want[1]}{want[0]}. {fix}"
+                    f"{where}: {what}{_path(names)} is {stored} on disk but the model expects "
+                    f"{_describe(leaf.shape, leaf.dtype)}. {_RETRAIN}"
                 )
 
-    def _verify(self, step: int, item: str, tree: Any, checksums: dict | None) -> None:
-        """Raise `UnreadableCheckpointError` if `tree` differs from what was saved."""
-        sums, finite = digest(tree)
-        paths = _flatten(tree)[1]
+    def _read_arrays(self, step: int, on_disk: dict[Names, Any], wanted: dict[Names, Any]):
+        """{names: array} of the `wanted` stored leaves ({names: abstract}), restored onto the
+        abstract leaves' shardings; every other stored leaf is skipped."""
+        nested = _nest(
+            [(n, _target(wanted[n]) if n in wanted else ocp.PLACEHOLDER) for n in on_disk]
+        )
+        restore_args = ocp.checkpoint_utils.construct_restore_args(nested)
+        out = self.manager.restore(
+            step,
+            args=ocp.args.Composite(
+                train_state=ocp.args.PyTreeRestore(nested, restore_args=restore_args)
+            ),
+        )
+        return {n: v for n, v in _flat(out["train_state"]).items() if n in wanted}
+
+    def _verify(self, arrays: dict[Names, Any], checksums: dict | None, what: str = "") -> None:
+        """Raise `UnreadableCheckpointError` if the restored `arrays` differ from what was
+        saved (checksums by key path) or are not finite."""
+        names = list(arrays)
+        sums, finite = digest([arrays[n] for n in names])
         if not finite.all():
+            bad = names[int(np.argmin(finite))]
+            raise UnreadableCheckpointError(f"{what}{_path(bad)} has non-finite values")
+        if checksums is None or checksums.get("format") != CHECKSUM_FORMAT:
+            return  # written before checksums by key path existed: restored unverified
+        stored = checksums["train_state"]
+        bad = [n for n, s in zip(names, sums) if stored.get(_path(n)) != s.tolist()]
+        if bad:
             raise UnreadableCheckpointError(
-                f"{item}{paths[int(np.argmin(finite))]} has non-finite values"
-            )
-        if checksums is None:
-            return
-        stored = np.asarray(checksums[item], np.uint64).reshape(-1, len(_SEEDS))
-        if stored.shape != sums.shape:
-            raise UnreadableCheckpointError(
-                f"{item} checksums cover {len(stored)} leaves, the item has {len(sums)}"
-            )
-        bad = np.flatnonzero(np.any(stored != sums, axis=1))
-        if bad.size:
-            raise UnreadableCheckpointError(
-                f"checksum mismatch in {item}{paths[bad[0]]} ({bad.size} leaves differ): "
-                "the files were changed or corrupted after saving"
+                f"checksum mismatch in {what}{_path(bad[0])} ({len(bad)} arrays differ): the "
+                "files were changed or corrupted after saving"
             )
 
     def _restore_step(
@@ -599,6 +733,7 @@ class Checkpointer:
                 for name in ("data", "config"):
                     if _json_digest(items[name]) != checksums[name]:
                         raise UnreadableCheckpointError(f"checksum mismatch in the {name} item")
+            on_disk = self._stored_arrays(step)
         except UnreadableCheckpointError:
             raise
         except Exception as err:  # noqa: BLE001 - orbax / tensorstore raise bare Exceptions
@@ -613,19 +748,16 @@ class Checkpointer:
                 )
             if found:
                 warnings.warn(f"resuming {where} with a changed config: {found}", stacklevel=3)
-        self._check_layout(step, items["layout"], "train_state", abstract_state)
-        flat_abstract, _ = _flatten(_abstract_like(abstract_state))
+        expected = named_leaves(abstract_state)
+        self._check_tree(step, on_disk, expected, "train_state ")
         try:
-            out = self.manager.restore(
-                step,
-                args=ocp.args.Composite(train_state=ocp.args.StandardRestore(flat_abstract)),
-            )
-            train_state = _unflatten(abstract_state, out["train_state"])
+            arrays = self._read_arrays(step, on_disk, dict(expected))
         except Exception as err:  # noqa: BLE001
-            # Layout, shapes, dtypes and config were checked above, so what fails here is
+            # Key paths, shapes, dtypes and config were checked above, so what fails here is
             # reading the data: missing, truncated or corrupted files, or an I/O error.
             raise UnreadableCheckpointError(f"{type(err).__name__}: {str(err)[:300]}") from err
-        self._verify(step, "train_state", train_state, checksums)
+        self._verify(arrays, checksums, "train_state ")
+        train_state = from_named(abstract_state, _nest(list(arrays.items())))
         return Restored(step, train_state, items["data"], items["config"])
 
     def _move_aside(self, step: int) -> pathlib.Path:
@@ -651,7 +783,7 @@ class Checkpointer:
         `abstract_state`: a pytree of arrays (or ShapeDtypeStructs with shardings) like the
         state to restore. `config`: if given, the stored config must equal it, else
         `CheckpointMismatchError` names the first differing dotted field (a warning instead
-        with `allow_config_change`). A layout, shape or dtype mismatch raises
+        with `allow_config_change`). A key-path, shape or dtype mismatch raises
         `CheckpointMismatchError` naming the first differing path. A step that cannot be read
         (I/O error, missing or truncated files, checksum mismatch, non-finite values) is
         moved to `<run>/unreadable/` with a warning naming it, and the previous one is tried.
@@ -683,30 +815,73 @@ class Checkpointer:
             )
         return None
 
-    def restore_params(self, step: int | None, abstract_params: Any) -> Any:
-        """Inference parameters of `step` (default: the best by val PDMS, else the latest),
-        checked against the layout and checksums saved with them."""
+    def params_step(self, step: int | None = None) -> int:
+        """`step`, or by default the best by validation PDMS, else the newest step."""
+        steps = self.steps()
         if step is None:
-            step = self.best_step() or self.manager.latest_step()
+            step = self.best_step() or (steps[-1] if steps else None)
         if step is None:
             raise FileNotFoundError(f"no checkpoint in {self.directory}")
-        items = self._read_json_items(step)
-        self._check_layout(step, items["layout"], "params", abstract_params)
-        flat_abstract, _ = _flatten(_abstract_like(abstract_params))
-        out = self.manager.restore(
-            step, args=ocp.args.Composite(params=ocp.args.StandardRestore(flat_abstract))
-        )
-        params = _unflatten(abstract_params, out["params"])
+        if step not in steps:
+            raise FileNotFoundError(f"no checkpoint of step {step} in {self.directory}: {steps}")
+        return step
+
+    def restore_params(self, step: int | None, abstract_params: Any) -> Any:
+        """The model state (trainable + frozen) of `step` (default: `params_step`).
+
+        `abstract_params`: the model's whole nnx.State (`nnx.split(model)[1]`, e.g. of
+        `nnx.eval_shape`), arrays or ShapeDtypeStructs; leaves without a sharding go to
+        device 0. Only the weights are read, not the optimiser state. A key-path, shape or
+        dtype difference raises `CheckpointMismatchError` naming the first; a checksum or
+        finiteness failure `UnreadableCheckpointError`.
+        """
+        step = self.params_step(step)
+        where = self.directory / str(step)
         try:
-            self._verify(step, "params", params, items.get("checksums"))
+            checksums = self._read_json_items(step).get("checksums")
+            stored = self._stored_arrays(step)
         except UnreadableCheckpointError as err:
-            raise UnreadableCheckpointError(
-                f"checkpoint step {step} in {self.directory}: {err}"
-            ) from None
-        return params
+            raise UnreadableCheckpointError(f"checkpoint {where}: {err}") from None
+        # The state's trainable and frozen parts are stored apart; the model sees one tree.
+        on_disk = {n[1:]: m for n, m in stored.items() if n[0] in ("params", "frozen")}
+        stored_as = {n[1:]: n for n in stored if n[0] in ("params", "frozen")}
+        expected = named_leaves(abstract_params)
+        self._check_tree(step, on_disk, expected, "")
+        wanted = {stored_as[n]: leaf for n, leaf in expected}
+        arrays = self._read_arrays(step, stored, wanted)
+        try:
+            self._verify(arrays, checksums)
+        except UnreadableCheckpointError as err:
+            raise UnreadableCheckpointError(f"checkpoint {where}: {err}") from None
+        model = {n[1:]: v for n, v in arrays.items()}
+        return from_named(abstract_params, _nest(list(model.items())))
 
     def close(self) -> None:
-        self.manager.close()
+        """Wait for the save in flight (raising its write error, if any), then close."""
+        try:
+            self.wait_until_finished()
+        finally:
+            self.manager.close()
+
+
+def restore_params(
+    stage_dir: str | pathlib.Path, step: int | None = None, *, abstract_state: Any
+) -> tuple[Any, int]:
+    """(model state, step) of a trained stage folder (the `workdir` of `loop.run_stage`,
+    holding `checkpoints/`): the best step by validation PDMS, else the newest, or `step`.
+
+    `abstract_state`: the model's whole nnx.State, e.g.
+    `nnx.split(nnx.eval_shape(lambda: ChainFlow(cfg, rngs=nnx.Rngs(0))))[1]`; its leaves
+    without a sharding are restored onto device 0. Raises FileNotFoundError without
+    checkpoints, `CheckpointMismatchError` naming the first differing key path when the model
+    is not the one that was trained, `UnreadableCheckpointError` on corrupted files.
+    """
+    folder = pathlib.Path(stage_dir) / CHECKPOINT_FOLDER
+    if not folder.is_dir():
+        raise FileNotFoundError(f"no {CHECKPOINT_FOLDER}/ folder in {stage_dir}")
+    with Checkpointer(folder) as ckpt:
+        step = ckpt.params_step(step)
+        return ckpt.restore_params(step, abstract_state), step
 
 
 def prepare_run_folder(workdir: str | pathlib.Path, resume: bool, overwrite: bool) -> pathlib.Path:
@@ -722,7 +897,7 @@ def prepare_run_folder(workdir: str | pathlib.Path, resume: bool, overwrite: boo
     # Checkpoints may sit in stage sub-folders (stage1/checkpoints, stage2/checkpoints).
     found = {
         str(c.relative_to(workdir)): sorted(int(p.name) for p in c.iterdir() if p.name.isdigit())
-        for c in (workdir.rglob("checkpoints") if workdir.is_dir() else [])
+        for c in (workdir.rglob(CHECKPOINT_FOLDER) if workdir.is_dir() else [])
         if c.is_dir()
     }
     found = {k: v for k, v in found.items() if v}

@@ -1,8 +1,13 @@
 """Run configuration: frozen dataclasses shared by the launcher, the loop and evaluation.
 
-The named configs (quickstart, paper, the ablations) live in `experiments/configs.py`. Every
-field is checked when the dataclass is built, so a bad value fails before any data is read
-or any step is trained; the error names the command-line flag (`--train.base-lr`, ...).
+One layer: `RunConfig` nests the model's own `cfjax.models.chainflow.ChainFlowConfig` as
+`model` (flags `--model.chain.num-modes`, `--model.flow.num-blocks`, ...), beside the data,
+training and evaluation sections. The model fields that depend on the data set (the BEV
+raster's channels and size, the VLM width) are filled from its manifest by `for_dataset`.
+The named configs (debug, quickstart, paper, the ablations) live in `cfjax.experiments.configs`.
+
+Every field is checked when the dataclass is built, so a bad value fails before any data is
+read or any step is trained; the error names the command-line flag (`--train.base-lr`, ...).
 Each field's docstring is its `--help` text.
 """
 
@@ -12,17 +17,14 @@ import dataclasses
 import math
 import numbers
 import os
-from typing import Literal
 
-# as cfjax.models.layers.COMPUTE_DTYPES and cfjax.diffusion.MAX_SAMPLING_STEPS (kept here so
-# that configs import without JAX)
-COMPUTE_DTYPES = ("float32", "bfloat16")
-MAX_DDIM_STEPS = 16
+from cfjax.models.chainflow import ChainFlowConfig
+
 DEFAULT_DATA_PATH = "data/synth"
 
 
 def _flag(section: str, name: str) -> str:
-    return f"--{section}.{name.replace('_', '-')}" if section else f"--{name.replace('_', '-')}"
+    return flag(f"{section}.{name}" if section else name)
 
 
 def _is_int(x) -> bool:
@@ -103,61 +105,16 @@ class DataConfig:
         _check_bools(self, "data", ("skip_bad_scenes",))
 
     @property
+    def on_bad_scene(self) -> str:
+        """The loader's `on_bad_scene` for `skip_bad_scenes`: "skip" or "raise"."""
+        return "skip" if self.skip_bad_scenes else "raise"
+
+    @property
     def may_generate(self) -> bool:
         """Whether a missing set at `path` is generated (see `synthetic`)."""
         if self.synthetic is None:
             return os.path.abspath(self.path) == os.path.abspath(DEFAULT_DATA_PATH)
         return self.synthetic
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    """The ChainFlow-VLA model (cfjax.models.chainflow.ChainFlowConfig is built from it and
-    the data set's BEV channels, raster size and VLM width)."""
-
-    preset: Literal["tiny", "small", "paper"] = "small"
-    """Model sizes: small (CPU), paper (the release's), tiny (tests and smoke runs)."""
-    d_model: int | None = None
-    """Must equal the preset's width (set by the preset; None: the preset's)."""
-    num_modes: int | None = None
-    """K, the Chain's proposals per scene (None: the preset's)."""
-    dit_blocks: int | None = None
-    """DiT blocks of the Flow (None: the preset's)."""
-    num_refiner_layers: int | None = None
-    """Refiner layers of the Chain (None: the preset's)."""
-    use_flow: bool = True
-    """Train stage II (the Flow); False: Chain + scorer only."""
-    flow_context: Literal["vlm", "bev"] = "vlm"
-    """What the Flow cross-attends to: VLM states (paper) or BEV scene tokens (Table 3)."""
-    flow_space: Literal["residual", "trajectory"] = "residual"
-    """What the Flow denoises: the residual to the proposal (the paper) or the trajectory."""
-    use_proposal_tokens: bool = False
-    """Feed the Chain's proposals to the DiT as extra context tokens."""
-    flow_prediction: Literal["epsilon", "sample"] = "epsilon"
-    """What the DiT predicts: the noise (the release) or the clean residual (sample)."""
-    # Sample: with a few hundred stage-II steps DDIM amplifies the eps model's shrunken
-    # predictions, while a sample model starts as "proposal unchanged".
-    lora_rank: int = 8
-    """Rank of the encoder's LoRA adapters on q and v (0: none)."""
-    remat_dit: bool = False
-    """Recompute DiT activations in the backward pass (less memory, more time)."""
-    compute_dtype: Literal["float32", "bfloat16"] = "float32"
-    """Activations and matmuls in bfloat16 (parameters, optimiser, losses stay float32)."""
-    # Meant for GPUs; on a CPU measure first (benchmarks/train.py --bf16).
-
-    def __post_init__(self):
-        _check_choice(self, "model", "preset", ("tiny", "small", "paper"))
-        _check_ints(
-            self, "model",
-            {"d_model": 1, "num_modes": 1, "dit_blocks": 1, "num_refiner_layers": 0,
-             "lora_rank": 0},
-            optional=("d_model", "num_modes", "dit_blocks", "num_refiner_layers"),
-        )  # fmt: skip
-        _check_bools(self, "model", ("use_flow", "use_proposal_tokens", "remat_dit"))
-        _check_choice(self, "model", "flow_context", ("vlm", "bev"))
-        _check_choice(self, "model", "flow_space", ("residual", "trajectory"))
-        _check_choice(self, "model", "flow_prediction", ("epsilon", "sample"))
-        _check_choice(self, "model", "compute_dtype", COMPUTE_DTYPES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,29 +162,24 @@ class TrainConfig:
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     """Validation (end of each stage, and every --train.eval-every steps) and the final
-    evaluation on the test split. Partial batches are dropped (static shapes)."""
+    evaluation on the test split. Partial batches are dropped (static shapes). The Flow's
+    DDIM steps when planning are the model's (`--model.ddim-steps`)."""
 
     num_scenes: int = 200
     """Test scenes of the final evaluation, in whole batches (validation: 4 at most)."""
-    ddim_steps: int = 4
-    """DDIM steps of the Flow when planning (1 .. 16)."""
     batch_size: int = 16
     """Scenes per evaluation batch; the test split must hold at least one batch."""
     num_pictures: int = 6
     """BEV pictures of chosen trajectories written to pictures/."""
 
     def __post_init__(self):
-        _check_ints(self, "eval", {"num_scenes": 1, "ddim_steps": 1, "batch_size": 1,
-                                   "num_pictures": 0})  # fmt: skip
-        if self.ddim_steps > MAX_DDIM_STEPS:
-            raise ValueError(
-                f"--eval.ddim-steps: got {self.ddim_steps}, wanted 1 .. {MAX_DDIM_STEPS}"
-            )
+        _check_ints(self, "eval", {"num_scenes": 1, "batch_size": 1, "num_pictures": 0})
 
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """One run: data, model, both training stages and evaluation."""
+    """One run: data, model, both training stages and evaluation, and how to treat an
+    existing run folder."""
 
     name: str = "quickstart"
     """Name of the run; its folder is runs/<name> unless a run folder is given."""
@@ -235,62 +187,129 @@ class RunConfig:
     """One line saying what the run is for."""
     workdir: str = ""
     """Run folder; empty: runs/<name>."""
+    resume: bool = False
+    """Continue the run folder's newest readable checkpoint (a finished stage is loaded,
+    not trained again)."""
+    overwrite: bool = False
+    """Delete the run folder and start over."""
+    allow_config_change: bool = False
+    """Resume although a field that changes the run differs from the run folder's
+    config.json (the changes are listed in a warning)."""
     data: DataConfig = DataConfig()
-    model: ModelConfig = ModelConfig()
+    model: ChainFlowConfig = ChainFlowConfig.small(bev_channels=8)
+    """The model; its BEV channels and raster size and its VLM width come from the data set
+    (`for_dataset`)."""
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name or "/" in self.name:
             raise ValueError(f"--name: got {self.name!r}, wanted a non-empty name without '/'")
-        for section, cls in (("data", DataConfig), ("model", ModelConfig),
+        _check_bools(self, "", ("resume", "overwrite", "allow_config_change"))
+        if self.resume and self.overwrite:
+            raise ValueError("--resume and --overwrite exclude each other; pass one of them")
+        for section, cls in (("data", DataConfig), ("model", ChainFlowConfig),
                              ("train", TrainConfig), ("eval", EvalConfig)):  # fmt: skip
             if not isinstance(getattr(self, section), cls):
                 raise ValueError(f"RunConfig.{section}: wanted a {cls.__name__}")
+        # What the model's own configs leave unchecked.
+        _check_ints(self.model.encoder, "model.encoder", {"lora_rank": 0})
 
     @property
     def run_dir(self) -> str:
         return self.workdir or f"runs/{self.name}"
 
 
+class DataSetError(ValueError):
+    """The data set does not exist, is incomplete, or does not fit the run's config."""
+
+
+# Model fields set from the data set's manifest (`for_dataset`); the data set's identity is
+# compared on resume instead of them.
+DATA_FIELDS = frozenset({
+    "model.encoder.image_size", "model.encoder.in_channels", "model.flow.vlm_dim",
+    "model.scorer.vlm_dim",
+})  # fmt: skip
+
+
+def for_dataset(model: ChainFlowConfig, manifest: dict) -> ChainFlowConfig:
+    """`model` for the data set of `manifest`: the BEV raster's channels (len(bev_channels))
+    and size (world.bev.size, square) as the encoder's input, the VLM width (world.vlm_dim)
+    as the scorer's and, with flow_context "vlm", the Flow's context width (with "bev" the
+    Flow reads the scene tokens, of width d_model)."""
+    world = manifest["world"]
+    channels = len(manifest["bev_channels"])
+    size = int(world["bev"]["size"])
+    vlm_dim = int(world["vlm_dim"])
+    patch = model.encoder.patch_size
+    if size % patch:
+        raise DataSetError(
+            f"the data set's BEV size {size} is not a multiple of the encoder's patch size "
+            f"{patch}; use a data set whose --data.bev-size is a multiple of {patch}, or set "
+            "--model.encoder.patch-size to a divisor of it"
+        )
+    d = model.encoder.d_model
+    encoder = dataclasses.replace(model.encoder, image_size=(size, size), in_channels=channels)
+    flow = dataclasses.replace(model.flow, vlm_dim=d if model.flow_context == "bev" else vlm_dim)
+    scorer = dataclasses.replace(model.scorer, vlm_dim=vlm_dim)
+    return dataclasses.replace(model, encoder=encoder, flow=flow, scorer=scorer)
+
+
 # Fields that may change when a run resumes: they do not change what a stage computes
-# (bookkeeping, evaluation, data-set generation parameters, the mesh layout). Every other
-# field of a finished or interrupted stage must match, unless explicitly allowed.
+# (bookkeeping, evaluation, data-set generation parameters, the mesh layout, recomputation
+# in the backward pass). Every other field of a finished or interrupted stage must match,
+# unless explicitly allowed.
 RESUMABLE_CHANGES = frozenset({
-    "name", "description", "workdir",
+    "name", "description", "workdir", "resume", "overwrite", "allow_config_change",
     "data.synthetic", "data.train_scenes", "data.test_scenes", "data.seed", "data.num_threads",
-    "model.remat_dit",
+    "model.flow.remat", "model.ddim_steps",
     "train.log_every", "train.checkpoint_every", "train.eval_every", "train.keep_checkpoints",
     "train.fsdp",
-    "eval.num_scenes", "eval.ddim_steps", "eval.batch_size", "eval.num_pictures",
+    "eval.num_scenes", "eval.batch_size", "eval.num_pictures",
 })  # fmt: skip
-# Fields stage I does not read (the Flow is built only in stage II).
-STAGE_TWO_ONLY = frozenset({
-    "train.stage2_steps", "model.use_flow", "model.dit_blocks", "model.flow_context",
-    "model.flow_space", "model.use_proposal_tokens", "model.flow_prediction",
-})  # fmt: skip
+# Fields stage I does not read (the Flow is built only in stage II): these and every field
+# under the STAGE_TWO_ONLY_SECTIONS.
+STAGE_TWO_ONLY = frozenset({"train.stage2_steps", "model.use_flow", "model.flow_context"})
+STAGE_TWO_ONLY_SECTIONS = ("model.flow.",)
 
 
 def flat_fields(config: RunConfig | dict) -> dict[str, object]:
-    """{"train.base_lr": 0.0002, ...} of a RunConfig (or of its `dataclasses.asdict`)."""
+    """{"train.base_lr": 0.0002, "model.chain.num_modes": 16, ...} of a RunConfig (or of its
+    `dataclasses.asdict`), nested sections joined with dots."""
     tree = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config
     out: dict[str, object] = {}
-    for key, value in tree.items():
-        if isinstance(value, dict):
-            out.update({f"{key}.{k}": v for k, v in value.items()})
-        else:
-            out[key] = value
+
+    def walk(node: dict, prefix: str) -> None:
+        for key, value in node.items():
+            if isinstance(value, dict):
+                walk(value, f"{prefix}{key}.")
+            else:
+                out[f"{prefix}{key}"] = value
+
+    walk(tree, "")
     return out
 
 
 def determining_fields(config: RunConfig, stage: int | None = None) -> dict[str, object]:
-    """The fields that fix what a stage (1 or 2; None: the whole run) computes."""
-    fields = {k: v for k, v in flat_fields(config).items() if k not in RESUMABLE_CHANGES}
+    """The fields that fix what a stage (1 or 2; None: the whole run) computes, apart from
+    the data set (whose identity, including what `for_dataset` reads, is compared on its
+    own)."""
+    skip = RESUMABLE_CHANGES | DATA_FIELDS
+    fields = {k: v for k, v in flat_fields(config).items() if k not in skip}
     if stage == 1:
-        fields = {k: v for k, v in fields.items() if k not in STAGE_TWO_ONLY}
+        fields = {
+            k: v for k, v in fields.items()
+            if k not in STAGE_TWO_ONLY and not k.startswith(STAGE_TWO_ONLY_SECTIONS)
+        }  # fmt: skip
     if stage == 2:
         fields.pop("train.stage1_steps", None)
     return fields
+
+
+def flag(key: str) -> str:
+    """The command-line flag of a dotted field: "model.chain.num_modes" ->
+    "--model.chain.num-modes"."""
+    return "--" + key.replace("_", "-")
 
 
 def config_changes(stored: dict, config: RunConfig, stage: int | None = None) -> list[str]:
@@ -301,11 +320,31 @@ def config_changes(stored: dict, config: RunConfig, stage: int | None = None) ->
     changes = []
     for key, value in determining_fields(config, stage).items():
         if key in old and _as_json(old[key]) != _as_json(value):
-            section, _, name = key.rpartition(".")
-            changes.append(f"{_flag(section, name)}: {old[key]!r} -> {value!r}")
+            changes.append(f"{flag(key)}: {old[key]!r} -> {value!r}")
     return changes
 
 
 def _as_json(value):
     # config.json holds JSON: tuples come back as lists, ints stay ints
     return list(value) if isinstance(value, tuple) else value
+
+
+def config_from_dict(tree: dict, cls=RunConfig):
+    """A config dataclass from its `dataclasses.asdict` (config.json): nested sections
+    rebuilt as their dataclasses, lists back to tuples where the field is a tuple; fields the
+    stored config lacks (written by an older version) keep their defaults, fields it has that
+    `cls` no longer has are dropped."""
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in tree:
+            continue
+        value, hint = tree[f.name], hints[f.name]
+        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            value = config_from_dict(value, hint)
+        elif isinstance(value, list) and typing.get_origin(hint) is tuple:
+            value = tuple(value)
+        kwargs[f.name] = value
+    return cls(**kwargs)

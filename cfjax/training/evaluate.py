@@ -2,23 +2,34 @@
 
 NAVSIM's benchmark number is the mean over scenes of each scene's PDMS (and likewise for each
 sub-score), with one submitted trajectory per scene. `score_trajectories` scores a batch of
-chosen trajectories with the JAX PDM score; `summarize` averages over scenes; `write_report`
-writes `eval.json` and `eval.md` into the run folder.
+chosen trajectories with the JAX PDM score; `summarize` averages over scenes;
+`evaluate_model` plans and scores a test split; `paired_differences` compares the methods of
+a table scene by scene; `write_report` writes `eval.json`, `eval_paired.json` and `eval.md`
+into the run folder.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
+import math
 import pathlib
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 from jaxtyping import Array, Float
+from tqdm.auto import tqdm
 
 from cfjax.metrics.pdm import pdm_score
 from cfjax.metrics.scene import PDMScene
+
+if TYPE_CHECKING:
+    from cfjax.training.config import RunConfig
 
 SUBSCORES = ("pdms", "nc", "dac", "ttc", "ep", "comfort", "ddc")
 _LABELS = {
@@ -30,6 +41,7 @@ _LABELS = {
     "comfort": "C",
     "ddc": "DDC",
 }
+WITHIN = 2.0  # a paired difference within this many standard errors is marked in tables
 
 
 def constant_velocity(ego_status: Float[Array, "B 11"], dt: float = 0.5, num_poses: int = 8):
@@ -60,24 +72,241 @@ def summarize(per_scene: Mapping[str, np.ndarray]) -> dict[str, float]:
     return out
 
 
-def markdown_table(results: Mapping[str, Mapping[str, float]]) -> str:
-    """Methods as rows, PDMS and sub-scores (in %) as columns."""
+# --- Planning and scoring a test split -----------------------------------------------------
+
+
+@dataclasses.dataclass
+class Evaluation:
+    """One method on the test split.
+
+    summary: mean of each sub-score over the scenes, and `num_scenes` (what eval.json holds).
+    per_scene: each sub-score, (N,) in scene order. scene_ids: (N,) the scenes' ids.
+    examples: a few planned scenes to draw (`draw_examples`).
+    """
+
+    summary: dict[str, float]
+    per_scene: dict[str, np.ndarray]
+    scene_ids: np.ndarray
+    examples: list[dict] = dataclasses.field(default_factory=list)
+
+
+def eval_scene_count(num_scenes: int, batch_size: int, available: int) -> int:
+    """Scenes `test_batches` yields: whole batches until `num_scenes` are covered, at most the
+    whole batches of the `available` scenes."""
+    return min(-(-num_scenes // batch_size), available // batch_size) * batch_size
+
+
+def test_batches(config: RunConfig, num_scenes: int) -> Iterator[dict]:
+    """Unshuffled test batches covering the first `num_scenes` scenes (last batch dropped if
+    partial, so every batch has the static shape)."""
+    from cfjax.data.loader import make_iterator
+
+    path = pathlib.Path(config.data.path) / "test"
+    it = make_iterator(
+        str(path), config.eval.batch_size, shuffle=False, num_epochs=1, drop_remainder=True,
+        on_bad_scene=config.data.on_bad_scene,
+    )  # fmt: skip
+    n = 0
+    for batch in it:
+        if n >= num_scenes:
+            break
+        n += len(batch["scene_id"])
+        yield batch
+
+
+@functools.partial(jax.jit, static_argnums=(0, 3))
+def _plan_jit(graphdef, state, batch, num_steps):
+    from cfjax.models import chainflow as cf
+
+    return cf.plan(graphdef, state, batch, num_steps)
+
+
+def _device_batch(batch: dict) -> dict:
+    return {k: jnp.asarray(v) for k, v in batch.items()}
+
+
+def _collect(scores: list[dict[str, np.ndarray]], ids: list[np.ndarray], examples) -> Evaluation:
+    per_scene = {k: np.concatenate([s[k] for s in scores]) for k in SUBSCORES}
+    return Evaluation(summarize(per_scene), per_scene, np.concatenate(ids), examples)
+
+
+def evaluate_model(
+    config: RunConfig,
+    graphdef: nnx.GraphDef,
+    state: nnx.State,
+    num_scenes: int,
+    num_steps: int | None = None,
+    keep_examples: int = 0,
+    desc: str = "eval",
+) -> Evaluation:
+    """PDMS and sub-scores of `plan` (with `num_steps` DDIM steps, default
+    `config.model.ddim_steps`) over the first `num_scenes` test scenes, plus up to
+    `keep_examples` planned scenes to draw."""
+    from cfjax.data.loader import to_pdm_scene
+
+    num_steps = num_steps or config.model.ddim_steps
+    scores, ids, examples = [], [], []
+    batches = list(test_batches(config, num_scenes))
+    for batch in tqdm(batches, desc=desc, leave=False, disable=jax.process_index() != 0):
+        dev = _device_batch(batch)
+        out = _plan_jit(graphdef, state, dev, num_steps)
+        s = score_trajectories(to_pdm_scene(dev), out.trajectory)
+        scores.append(s)
+        ids.append(np.asarray(batch["scene_id"]))
+        for i in range(min(len(batch["scene_id"]), keep_examples - len(examples))):
+            examples.append({
+                "scene": {k: np.asarray(v[i]) for k, v in batch.items()},
+                "proposals": np.asarray(out.proposals[i]),
+                "candidates": np.asarray(out.candidates[i]),
+                "chosen": np.asarray(out.trajectory[i]),
+                "pdms": float(s["pdms"][i]),
+            })  # fmt: skip
+    return _collect(scores, ids, examples)
+
+
+def evaluate_constant_velocity(config: RunConfig, num_scenes: int) -> Evaluation:
+    """The constant-velocity baseline on the same test scenes as `evaluate_model`."""
+    from cfjax.data.loader import to_pdm_scene
+
+    scores, ids = [], []
+    for batch in test_batches(config, num_scenes):
+        dev = _device_batch(batch)
+        scores.append(score_trajectories(to_pdm_scene(dev), constant_velocity(dev["ego_status"])))
+        ids.append(np.asarray(batch["scene_id"]))
+    return _collect(scores, ids, [])
+
+
+def draw_examples(examples: list[dict], folder: pathlib.Path, tag: str) -> list[str]:
+    """BEV pictures like the paper's figures: expert green, AR proposals grey, refined
+    candidates cyan, chosen red. Drawn on `matplotlib.figure.Figure` objects (no pyplot, so
+    a notebook's backend is left alone)."""
+    from matplotlib.figure import Figure
+
+    from cfjax.viz import draw_scene
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, ex in enumerate(examples):
+        fig = Figure(figsize=(4.5, 5.2))
+        ax = fig.subplots()
+        same = np.allclose(ex["candidates"], ex["proposals"])
+        draw_scene(
+            ax, ex["scene"], proposals=ex["proposals"],
+            candidates=None if same else ex["candidates"], chosen=ex["chosen"],
+        )  # fmt: skip
+        ax.set_xlabel(f"{tag}: PDMS {100 * ex['pdms']:.1f}", fontsize=8)
+        ax.legend(loc="lower right", fontsize=6)
+        fig.tight_layout()
+        path = folder / f"{tag}_{i:02d}.png"
+        fig.savefig(path, dpi=110)
+        paths.append(str(path))
+    return paths
+
+
+# --- Paired comparison of methods ----------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class PairedDifference:
+    """PDMS of a method minus that of the row above it, paired scene by scene.
+
+    d_i = pdms_i(method) - pdms_i(previous) over the N shared scenes;
+    diff = mean(d); se = std(d, ddof=1) / sqrt(N) (NaN for N < 2);
+    within = |diff| <= 2 se: the two rows are not told apart by these scenes.
+    """
+
+    versus: str
+    diff: float
+    se: float
+    num_scenes: int
+
+    @property
+    def within(self) -> bool:
+        return not math.isfinite(self.se) or abs(self.diff) <= WITHIN * self.se
+
+
+def paired_difference(
+    a: np.ndarray, b: np.ndarray, versus: str, ids_a=None, ids_b=None
+) -> PairedDifference:
+    """`a - b` paired per scene (`PairedDifference`); a and b are (N,) per-scene PDMS of the
+    same scenes in the same order (checked on the scene ids when given)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired_difference: per-scene PDMS of shapes {a.shape} and {b.shape}")
+    if ids_a is not None and ids_b is not None and not np.array_equal(ids_a, ids_b):
+        raise ValueError(
+            f"paired_difference against {versus!r}: the two methods were scored on different "
+            "scenes (scene ids differ); evaluate both on the same test batches"
+        )
+    d = a - b
+    n = len(d)
+    se = float(np.std(d, ddof=1) / math.sqrt(n)) if n >= 2 else math.nan
+    return PairedDifference(versus, float(np.mean(d)) if n else math.nan, se, n)
+
+
+def paired_differences(evaluations: Mapping[str, Evaluation]) -> dict[str, PairedDifference]:
+    """For each method after the first (in table order), its `PairedDifference` against the
+    method of the row above."""
+    names = list(evaluations)
+    return {
+        name: paired_difference(
+            evaluations[name].per_scene["pdms"],
+            evaluations[prev].per_scene["pdms"],
+            prev,
+            evaluations[name].scene_ids,
+            evaluations[prev].scene_ids,
+        )  # fmt: skip
+        for prev, name in zip(names, names[1:])
+    }
+
+
+# --- Reports -------------------------------------------------------------------------------
+
+
+def markdown_table(
+    results: Mapping[str, Mapping[str, float]],
+    paired: Mapping[str, PairedDifference] | None = None,
+) -> str:
+    """Methods as rows, PDMS and sub-scores (in %) as columns. With `paired`, a last column
+    gives each row's PDMS minus the row above's, paired per scene, +- its standard error (in
+    PDMS points), marked "(within 2 SE)" when |difference| <= 2 SE."""
     head = "| method | " + " | ".join(_LABELS[k] for k in SUBSCORES) + " | scenes |"
     rule = "|---|" + "---:|" * (len(SUBSCORES) + 1)
-    rows = [
-        f"| {name} | "
-        + " | ".join(f"{100 * r[k]:.2f}" for k in SUBSCORES)
-        + f" | {r.get('num_scenes', '')} |"
-        for name, r in results.items()
-    ]
+    if paired is not None:
+        head += " ΔPDMS vs row above ± SE |"
+        rule += "---:|"
+    rows = []
+    for name, r in results.items():
+        row = (
+            f"| {name} | "
+            + " | ".join(f"{100 * r[k]:.2f}" for k in SUBSCORES)
+            + f" | {r.get('num_scenes', '')} |"
+        )
+        if paired is not None:
+            p = paired.get(name)
+            if p is None:
+                row += " |"
+            else:
+                mark = f" (within {WITHIN:g} SE)" if p.within else ""
+                row += f" {100 * p.diff:+.2f} ± {100 * p.se:.2f}{mark} |"
+        rows.append(row)
     return "\n".join([head, rule, *rows])
 
 
-def write_report(folder: str | pathlib.Path, results: Mapping[str, Mapping[str, float]]) -> str:
-    """Write eval.json and eval.md (the Markdown table); returns the table."""
+def write_report(
+    folder: str | pathlib.Path,
+    results: Mapping[str, Mapping[str, float]],
+    paired: Mapping[str, PairedDifference] | None = None,
+) -> str:
+    """Write eval.json (the summaries), eval_paired.json (with `paired`: each row's paired
+    PDMS difference to the row above, its SE and whether it is within 2 SE) and eval.md (the
+    Markdown table); returns the table."""
     folder = pathlib.Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "eval.json").write_text(json.dumps(results, indent=2))
-    table = markdown_table(results)
+    if paired is not None:
+        rows = {k: {**dataclasses.asdict(p), "within_2se": p.within} for k, p in paired.items()}
+        (folder / "eval_paired.json").write_text(json.dumps(rows, indent=2))
+    table = markdown_table(results, paired)
     (folder / "eval.md").write_text(table + "\n")
     return table

@@ -1,16 +1,22 @@
 """One training stage, end to end: set up, resume, step, log, checkpoint, validate.
 
 The loop is model-agnostic: a `StageSpec` says how to build the model, which parameters
-train, the loss, where batches come from and how to validate. cfjax.training.chainflow
+train, the loss, where batches come from and how to validate. cfjax.training.pipeline
 builds the two ChainFlow-VLA stages from it.
+
+No step waits for the host: batches are loaded and put on the devices by a background
+thread (`DevicePrefetch`), the finiteness of the loss terms is tracked on the device and
+read on log and save steps only, and checkpoints are written asynchronously.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
-import math
 import pathlib
+import queue
+import threading
 import time
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -23,6 +29,7 @@ from cfjax.training import checkpoints as ck
 from cfjax.training import optim
 from cfjax.training import sharding as shd
 from cfjax.training import state as st
+from cfjax.training.config import TrainConfig
 
 
 class DataIterator(Protocol):
@@ -41,14 +48,19 @@ class StageSpec:
 
     make_model: rngs -> nnx.Module; trainable: an nnx filter for the trained parameters;
     loss_fn(model, batch, key) -> (loss, terms); make_data() -> DataIterator over training
-    batches (per-process share of the global batch); validate(graphdef, params, frozen) ->
-    metrics dict (must contain "val_pdms" for best-checkpoint tracking); init_params rewrites
-    the fresh state (e.g. stage II from stage I).
+    batches (per-process share of the global batch `train.batch_size`); validate(graphdef,
+    params, frozen) -> metrics dict (must contain "val_pdms" for best-checkpoint tracking);
+    init_params rewrites the fresh state (e.g. stage II from stage I).
 
-    Checkpoints are saved every `checkpoint_every` steps, at every multiple of
-    `validate_every` (> 0; 0 validates only at the end) and at `total_steps`; validation runs
-    right after the save, so a failing validation never costs the checkpoint. `config` is
-    stored with every checkpoint and must match on resume unless `allow_config_change`.
+    `train` holds the optimiser settings (peak lr from `base_lr` and the global batch, weight
+    decay, warm-up), logging, checkpointing, retention and the FSDP mesh axis; `total_steps`
+    is this stage's number of updates, and the stage's initialisation and noise seed is
+    `train.seed + 10 * stage`. Checkpoints are saved every `train.checkpoint_every` steps, at
+    every multiple of `train.eval_every` (> 0; 0 validates only at the end) and at
+    `total_steps`; validation runs once the save is on disk, so a failing validation never
+    costs the checkpoint. `config` is stored with every checkpoint and must match on resume
+    unless `allow_config_change`. `prefetch`: batches a background thread loads and puts on
+    the devices ahead of the step (0: loaded in the step's thread, between steps).
     """
 
     name: str
@@ -57,30 +69,28 @@ class StageSpec:
     loss_fn: st.LossFn
     make_data: Callable[[], DataIterator]
     total_steps: int
-    global_batch: int
+    train: TrainConfig
+    stage: int = 1
     validate: Callable[[nnx.GraphDef, nnx.State, nnx.State], dict[str, float]] | None = None
     init_params: Callable[[nnx.State, nnx.State], tuple[nnx.State, nnx.State]] | None = None
-    base_lr: float = 2e-4
-    weight_decay: float = 1e-4
-    warmup_fraction: float = 0.1
-    seed: int = 0
-    log_every: int = 20
-    checkpoint_every: int = 200
-    keep_checkpoints: int = 3
-    fsdp: int = 1
     config: dict = dataclasses.field(default_factory=dict)
     progress: bool = True
-    validate_every: int = 0
     allow_config_change: bool = False
+    prefetch: int = 2
+
+    @property
+    def seed(self) -> int:
+        return self.train.seed + 10 * self.stage
 
     def check(self) -> None:
         """Raise ValueError naming the first field out of range (before anything is built)."""
+        if not isinstance(self.train, TrainConfig):
+            raise ValueError(f"StageSpec {self.name!r}: train must be a TrainConfig")
+        t = self.train
         optim.check_hyperparameters(
-            self.total_steps, self.global_batch, self.base_lr, self.weight_decay,
-            self.warmup_fraction,
-        )  # fmt: skip
-        for name, low in (("log_every", 1), ("checkpoint_every", 1), ("keep_checkpoints", 1),
-                          ("fsdp", 1), ("validate_every", 0)):  # fmt: skip
+            self.total_steps, t.batch_size, t.base_lr, t.weight_decay, t.warmup_fraction
+        )
+        for name, low in (("stage", 0), ("prefetch", 0)):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise ValueError(
@@ -91,14 +101,74 @@ class StageSpec:
         """Whether validation runs after the checkpoint of `step`."""
         if self.validate is None:
             return False
-        return step == self.total_steps or (
-            self.validate_every > 0 and step % self.validate_every == 0
-        )
+        every = self.train.eval_every
+        return step == self.total_steps or (every > 0 and step % every == 0)
 
     def saves_at(self, step: int) -> bool:
         return (
-            step % self.checkpoint_every == 0 or step == self.total_steps or self.validates_at(step)
+            step % self.train.checkpoint_every == 0
+            or step == self.total_steps
+            or self.validates_at(step)
         )
+
+
+class DevicePrefetch:
+    """(device batch, data state after it), `size` batches ahead of the step.
+
+    A background thread reads host batches from `data`, puts them onto the mesh
+    (`shd.shard_batch`: device_put with the batch sharding) and queues them with the
+    iterator's state after each, so host loading and the host-to-device copy overlap the
+    running step, and a checkpoint stores the state of the last batch trained on, not of the
+    last one loaded. Reads exactly `count` batches. An error in the thread is raised by the
+    `next` that would have returned its batch. `size` 0 loads in the caller's thread.
+    """
+
+    def __init__(self, data: DataIterator, mesh, size: int, count: int):
+        self._data, self._mesh, self._left = data, mesh, count
+        self._thread = None
+        if size > 0 and count > 0:
+            self._queue: queue.Queue = queue.Queue(size)
+            self._stop = threading.Event()
+            self._thread = threading.Thread(target=self._fill, name="cfjax-prefetch", daemon=True)
+            self._thread.start()
+
+    def _load(self) -> tuple[Any, dict]:
+        batch = shd.shard_batch(next(self._data), self._mesh)
+        return batch, copy.deepcopy(self._data.get_state())
+
+    def _fill(self) -> None:
+        try:
+            for _ in range(self._left):
+                item = (self._load(), None)
+                while not self._put(item):
+                    if self._stop.is_set():
+                        return
+        except BaseException as err:  # noqa: BLE001 - handed to the consumer
+            while not self._put((None, err)) and not self._stop.is_set():
+                pass
+
+    def _put(self, item) -> bool:
+        try:
+            self._queue.put(item, timeout=0.1)
+            return True
+        except queue.Full:
+            return False
+
+    def __next__(self) -> tuple[Any, dict]:
+        if self._thread is None:
+            if self._left <= 0:
+                raise StopIteration
+            self._left -= 1
+            return self._load()
+        item, err = self._queue.get()
+        if err is not None:
+            raise err
+        return item
+
+    def close(self) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
 
 
 @dataclasses.dataclass
@@ -148,22 +218,21 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
     """Train one stage in `workdir`, resuming from its newest readable checkpoint.
 
     The caller applies the --resume / --overwrite rules (`ck.prepare_run_folder`) first.
-    Every save checks that parameters and optimiser state are finite first
-    (`st.NonFiniteStateError` otherwise, nothing written). A checkpoint of another layout or
-    config raises `ck.CheckpointMismatchError`; an unreadable one is moved aside (see
+    A non-finite loss term raises `st.NonFiniteLossError` at the next log or save step,
+    naming the first bad step and term (nothing after it is saved). Every save checks that
+    parameters and optimiser state are finite first (`st.NonFiniteStateError` otherwise,
+    nothing written). A checkpoint of another layout or config raises
+    `ck.CheckpointMismatchError`; an unreadable one is moved aside (see
     `ck.Checkpointer.restore_latest`). A finished stage (checkpoint at `total_steps`)
     returns at once with its parameters and recorded validation metrics; if its validation
     had failed, only the validation runs again.
     """
     spec.check()
+    t = spec.train
     # --- Set up mesh, optimiser and state ---------------------------------------------
-    mesh = mesh or shd.make_mesh(spec.fsdp)
+    mesh = mesh or shd.make_mesh(t.fsdp)
     tx, schedule = optim.make_optimizer(
-        spec.total_steps,
-        spec.global_batch,
-        spec.base_lr,
-        spec.weight_decay,
-        spec.warmup_fraction,
+        spec.total_steps, t.batch_size, t.base_lr, t.weight_decay, t.warmup_fraction
     )
     graphdef, state, shardings = st.init_train_state(
         spec.make_model, spec.trainable, tx, mesh, spec.seed, init_params=spec.init_params
@@ -174,9 +243,9 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
 
     # --- Load checkpoint --------------------------------------------------------------
     lead = jax.process_index() == 0  # the one process that logs
-    ckpt = ck.Checkpointer(workdir / "checkpoints", keep=spec.keep_checkpoints, cleanup_tmp=lead)
-    writer = None
-    bar = None
+    ckpt = ck.Checkpointer(workdir / ck.CHECKPOINT_FOLDER, keep=t.keep_checkpoints,
+                           cleanup_tmp=lead)  # fmt: skip
+    writer = bar = batches = None
     try:
         restored = ckpt.restore_latest(state, spec.config, spec.allow_config_change)
         start = 0
@@ -187,11 +256,8 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
             start = restored.step
         writer = MetricWriter(workdir, enabled=lead)
 
-        def save(step: int) -> None:
-            params = nnx.merge_state(state.params, state.frozen)
-            ckpt.save(step, state, params, data.get_state(), spec.config)
-
         def validate(step: int) -> dict[str, float]:
+            ckpt.wait_until_finished()  # the step is on disk before validation can fail
             metrics = {
                 k: float(v) for k, v in spec.validate(graphdef, state.params, state.frozen).items()
             }
@@ -215,20 +281,22 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
             disable=not (spec.progress and lead),
             dynamic_ncols=True,
         )
+        batches = DevicePrefetch(data, mesh, spec.prefetch, spec.total_steps - start)
         t_last, n_last, rate = time.perf_counter(), start, 0.0
-        step = start
+        step, watch = start, None
         for step in range(start + 1, spec.total_steps + 1):
-            batch = shd.shard_batch(next(data), mesh)
+            batch, data_state = next(batches)
             state, metrics = train_step(state, batch, rng)
-            # Only the scalar total crosses to the host every step; all terms on log steps
-            # or when the total is bad, so the error names the offending term.
-            loss_ok = math.isfinite(float(metrics["loss"]))
-            if not loss_ok or step % spec.log_every == 0 or step == spec.total_steps:
+            # The finiteness of every term is kept on the device (no host sync per step) and
+            # read on log and save steps; the error names the first bad step and term.
+            watch = st.watch_finite(watch or st.start_finite_watch(metrics), metrics, state.step)
+            logs = step % t.log_every == 0 or step == spec.total_steps
+            if logs or spec.saves_at(step):
+                st.check_watch(watch, ckpt.describe_newest)
+            if logs:
                 host = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                if not loss_ok:
-                    st.check_finite(host, step, ckpt.describe_newest())
                 now = time.perf_counter()
-                rate = (step - n_last) * spec.global_batch / max(now - t_last, 1e-9)
+                rate = (step - n_last) * t.batch_size / max(now - t_last, 1e-9)
                 t_last, n_last = now, step
                 host.update(lr=float(schedule(step - 1)), samples_per_second=rate)
                 writer.write(step, host)
@@ -238,15 +306,17 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
             bar.update(1)
             # --- Save, then validate: a validation error never costs the checkpoint --------
             if spec.saves_at(step):
-                save(step)
+                ckpt.save(step, state, data_state, spec.config)
             if spec.validates_at(step):
                 metrics = validate(step)
                 if step == spec.total_steps:
                     final_metrics = metrics
     finally:
+        if batches is not None:
+            batches.close()
         if bar is not None:
             bar.close()
         if writer is not None:
             writer.close()
-        ckpt.close()
+        ckpt.close()  # waits for the save in flight
     return StageResult(graphdef, state.params, state.frozen, step, final_metrics, rate)

@@ -129,6 +129,39 @@ def check_finite(metrics: dict[str, Any], step: int, newest: str | None = None) 
         raise NonFiniteLossError(f"non-finite loss at step {step}: {terms}; stopping, {newest}.")
 
 
+FiniteWatch = tuple[jax.Array, dict[str, jax.Array]]
+
+
+@jax.jit
+def start_finite_watch(metrics: dict[str, jax.Array]) -> FiniteWatch:
+    """(first bad step () int32 = 0: none yet, metrics of that step), on the metrics' devices."""
+    return jnp.zeros((), jnp.int32), jax.tree.map(jnp.zeros_like, metrics)
+
+
+@jax.jit
+def watch_finite(watch: FiniteWatch, metrics: dict[str, jax.Array], step: jax.Array):
+    """Keep the first step (and its metrics) with a non-finite metric, on the device.
+
+    The loop reads the watch on log and save steps only, so no step waits for the host;
+    `check_finite` on the host copy then names the step and the term.
+    """
+    bad_step, bad_metrics = watch
+    finite = jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(metrics)]).all()
+    first = (bad_step == 0) & ~finite
+    bad_metrics = jax.tree.map(lambda old, new: jnp.where(first, new, old), bad_metrics, metrics)
+    return jnp.where(first, step.astype(jnp.int32), bad_step), bad_metrics
+
+
+def check_watch(watch: FiniteWatch, newest: Callable[[], str] | None = None) -> None:
+    """Raise `NonFiniteLossError` for the first non-finite step the watch saw (a host sync).
+
+    `newest()`: the phrase naming the newest checkpoint for the message, asked for only then.
+    """
+    bad_step, bad_metrics = jax.device_get(watch)
+    if int(bad_step):
+        check_finite(bad_metrics, int(bad_step), newest() if newest else None)
+
+
 def merge_pure(dst: dict, src: dict, path: tuple[str, ...] = ()) -> tuple[dict, list[str]]:
     """Copy leaves of nested dict `src` into `dst` where the path and shape match.
 

@@ -1,6 +1,7 @@
 """Write a synthetic data set to disk, with a progress bar.
 
     python -m cfjax.world.generate --out data/synth --train 20000 --test 2000 --seed 0
+    python -m cfjax.world.generate ... --twin 200            # + OUT/twin: 200 twin pairs
 
 Layout: OUT/manifest.json, OUT/<split>/shard_00000.cfs, ... (format: `cfjax.data.shards`).
 Scene i of a split depends only on (seed, split, i), so any worker count gives the same files.
@@ -32,8 +33,8 @@ from tqdm import tqdm
 from cfjax.data.schema import SCHEMA_VERSION
 from cfjax.data.shards import write_shard
 from cfjax.world.bev import CHANNELS, BevConfig
-from cfjax.world.generator import SPLITS, WorldConfig, generate_scenes
-from cfjax.world.scenes import SCENE_TYPES
+from cfjax.world.generator import SPLITS, TWIN_SPLIT, WorldConfig, generate_scenes
+from cfjax.world.scenes import FACTS, SCENE_TYPES
 
 GENERATOR = "cfjax.world.generate"  # the manifest's "generator": what --overwrite may replace
 MAX_BEV_SIZE = 1024  # pixels per side; a larger raster is a typo, not a data set
@@ -46,6 +47,8 @@ class GenerateArgs:
     out: str = "data/synth"  # output folder (manifest.json, train/, test/)
     train: int = 20000  # training scenes (>= 0; --train and --test not both 0)
     test: int = 2000  # test scenes (>= 0)
+    twin: int = 0  # twin pairs (>= 0): OUT/twin holds 2 scenes per pair, fact on / off
+    twin_facts: tuple[str, ...] = FACTS  # facts the pairs cycle through (each has a twin)
     seed: int = 0  # data-set seed (>= 0); scene i of a split depends only on (seed, split, i)
     shard_size: int = 500  # scenes per shard file
     workers: int = 2  # processes
@@ -67,12 +70,18 @@ def check_args(args: GenerateArgs) -> WorldConfig:
         return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
 
     need(isinstance(args.out, str) and args.out.strip() != "", "out", args.out, "a folder path")
-    for option in ("train", "test"):
+    for option in ("train", "test", "twin"):
         value = getattr(args, option)
         need(is_int(value) and value >= 0, option, value, "a scene count >= 0")
-    if args.train == 0 and args.test == 0:
-        raise ValueError("generate: --train 0 and --test 0: nothing to generate; ask for at "
-                         "least one scene")  # fmt: skip
+    if args.train == 0 and args.test == 0 and args.twin == 0:
+        raise ValueError("generate: --train 0, --test 0 and --twin 0: nothing to generate; ask "
+                         "for at least one scene")  # fmt: skip
+    facts = args.twin_facts
+    need(isinstance(facts, (tuple, list)) and len(facts) > 0 and not isinstance(facts, str),
+         "twin-facts", facts, f"one or more of {' '.join(FACTS)}")  # fmt: skip
+    for fact in facts:
+        need(fact in FACTS, "twin-facts", fact, f"a fact with a twin, one of {' '.join(FACTS)}")
+    need(len(set(facts)) == len(facts), "twin-facts", facts, "each fact at most once")
     need(is_int(args.seed) and args.seed >= 0, "seed", args.seed, "an integer >= 0")
     need(is_int(args.shard_size) and args.shard_size >= 1, "shard-size", args.shard_size, ">= 1")
     need(is_int(args.workers) and args.workers >= 1, "workers", args.workers, ">= 1")
@@ -91,6 +100,7 @@ def check_args(args: GenerateArgs) -> WorldConfig:
         bev=BevConfig(int(args.bev_size), float(res)),
         vlm_dim=int(args.vlm_dim),
         reference_selector=args.reference_selector,
+        twin_facts=tuple(facts),
     )
 
 
@@ -188,7 +198,10 @@ def _swap_in(tmp: str, out: str, overwrite: bool) -> None:
 def _write_split(tmp: str, split: str, count: int, args: GenerateArgs, cfg: WorldConfig, ctx):
     out_dir = os.path.join(tmp, split)
     os.makedirs(out_dir)
-    bounds = list(range(0, count, args.shard_size)) + [count]
+    step = args.shard_size
+    if split == TWIN_SPLIT:  # a pair never straddles two shards
+        step = max(2, step + step % 2)
+    bounds = list(range(0, count, step)) + [count]
     jobs = [
         (out_dir, split, k, lo, hi, args.seed, cfg.to_dict())
         for k, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:]))
@@ -257,7 +270,8 @@ def generate_dataset(args: GenerateArgs) -> dict:
         shutil.rmtree(tmp)
     os.makedirs(tmp)
     try:
-        for split, count in (("train", args.train), ("test", args.test)):
+        for split, count in (("train", args.train), ("test", args.test),
+                             (TWIN_SPLIT, 2 * args.twin)):  # fmt: skip
             if count > 0:
                 manifest["splits"][split] = _write_split(tmp, split, count, args, cfg, ctx)
         # The manifest goes last: a folder without one is incomplete (the loader refuses it).

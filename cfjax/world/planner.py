@@ -8,8 +8,9 @@ lies inside the row's corridor, or a stop line (red light):
     s* = s0 + v T + v (v - v_lead) / (2 sqrt(a_max b)),
     a  = a_max (1 - (v / v_des(s))^4 - (s* / gap)^2),
 
-clipped to [-A_BRAKE, a_max] and rate-limited by JERK_MAX. v_des(s) is the row's target
-capped by a braking envelope of the speed limit and the path curvature
+clipped to [-A_BRAKE, a_max] and rate-limited by JERK_MAX; above v_des the free-road term
+is at most -OVER_GAIN (v - v_des), so the car keeps to a lower limit it enters. v_des(s) is
+the row's target capped by a braking envelope of the speed limit and the path curvature
 (v <= sqrt(A_LAT / kappa), v <= YAW_RATE / kappa), so the car slows before a curve or a
 construction zone rather than in it.
 
@@ -41,6 +42,8 @@ HEADWAY = 1.2  # s
 MIN_GAP = 2.5  # m
 A_LAT = 2.5  # m/s^2, lateral acceleration for the curvature speed cap
 YAW_RATE = 0.7  # rad/s, yaw-rate cap (NAVSIM comfort bound 0.95)
+OVER_GAIN = 2.0  # 1/s, speed-error gain above the desired speed
+B_ENVELOPE = 1.5  # m/s^2, braking the speed envelope plans with (below B_COMF: slack for IDM)
 CORRIDOR_MARGIN = 0.4  # m
 
 # Feasibility limits that every expert trajectory obeys (checked by the generator and tests).
@@ -76,7 +79,7 @@ def coarse(route: Path, step: int = 4) -> Path:
 
 
 def speed_envelope(
-    route: Path, offset: np.ndarray, limit: np.ndarray, b: float = B_COMF
+    route: Path, offset: np.ndarray, limit: np.ndarray, b: float = B_ENVELOPE
 ) -> np.ndarray:
     """Highest speed (N,) at each route point from which every later cap can be met by braking
     at `b`: v_env(s)^2 = min_{s' >= s} (v_cap(s')^2 + 2 b (s' - s))."""
@@ -151,6 +154,7 @@ def idm_rollout(
         s_star = np.maximum(MIN_GAP + v * HEADWAY + v * (v - lead_v) / sqrt_ab, 0.0)
         interact = (s_star / np.maximum(lead_gap, 0.1)) ** 2
         free = 1.0 - (v / np.maximum(v_des, 0.1)) ** 4
+        free = np.where(v > v_des, np.minimum(free, -OVER_GAIN * (v - v_des) / A_MAX), free)
         a_idm = np.minimum(np.maximum(A_MAX * (free - interact), -A_BRAKE), A_MAX)
         a = a + np.minimum(np.maximum(a_idm - a, -JERK_MAX * DT), JERK_MAX * DT)
         v_next = np.maximum(v + a * DT, 0.0)
@@ -229,15 +233,15 @@ def resample_poses(poses: np.ndarray, n_out: int) -> np.ndarray:
 
 
 def long_target(poses10: np.ndarray) -> np.ndarray:
-    """The official 'long' target: 10 poses at 0.5 s (5 s) resampled to 8 poses at 0.625 s
-    (linear in time from the origin, heading unwrapped)."""
-    knots = np.concatenate([np.zeros((1, 3)), poses10], 0)
-    knots[:, 2] = np.unwrap(knots[:, 2])
-    t_knot = 0.5 * np.arange(11)
-    t = 5.0 / 8.0 * np.arange(1, 9)
-    out = np.stack([np.interp(t, t_knot, knots[:, c]) for c in range(3)], -1)
-    out[:, 2] = wrap(out[:, 2])
-    return out
+    """The release's 'long' target: a cubic spline (not-a-knot, scipy's default) through the
+    10 poses at 0.5 .. 5 s (pose index i = 0 .. 9, heading as stored, not unwrapped),
+    sampled at index x_k = k + (k + 1)(k + 2) / 36, k = 0 .. 7, i.e. t = 0.5 (x_k + 1) =
+    0.528, 1.083, 1.667, 2.278, 2.917, 3.583, 4.278, 5.000 s."""
+    from scipy.interpolate import CubicSpline
+
+    k = np.arange(8)
+    x = k + (k + 1) * (k + 2) / 36.0
+    return CubicSpline(np.arange(10), poses10, axis=0)(x)
 
 
 def box_corners(box: np.ndarray) -> np.ndarray:

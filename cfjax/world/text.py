@@ -52,20 +52,29 @@ def caption(semantics: dict, scene_type: str, command: int, route_exit: int | No
     elif light == LIGHT_GREEN:
         parts.append(pick("The traffic light is green.", "Green light, proceed."))
     closed = semantics.get("closed_exit", -1)
-    if closed >= 0 and route_exit is not None:
+    if closed >= 0 and route_exit is not None and route_exit >= 0:
         parts.append(
             pick(
                 "Road closed sign: the {} exit is closed, take the {} exit.",
                 "The road {} is closed; detour {}.",
             ).format(DIRECTION[closed], DIRECTION[route_exit])
         )
-    if semantics.get("construction", False):
-        parts.append(
-            pick(
-                "Construction zone in {:.0f} metres, speed limit 30 km/h.",
-                "Roadworks ahead after {:.0f} m, slow down to 30.",
-            ).format(semantics.get("construction_start", 0.0))
-        )
+    if semantics.get("hazard", False):
+        ahead = semantics.get("hazard_distance", 0.0)
+        if semantics.get("obstacle") == "road works":
+            parts.append(
+                pick(
+                    "Road works close your lane {:.0f} metres ahead, speed limit 30 km/h.",
+                    "Construction zone with workers in your lane in {:.0f} m, slow to 30.",
+                ).format(ahead)
+            )
+        else:
+            parts.append(
+                pick(
+                    "Stalled truck {:.0f} metres ahead in your lane.",
+                    "A broken-down vehicle blocks your lane {:.0f} m ahead.",
+                ).format(ahead)
+            )
     if semantics.get("lead_braking", False):
         parts.append(pick("The car ahead is braking.", "Brake lights on the lead vehicle."))
     change = semantics.get("lane_change", 0)

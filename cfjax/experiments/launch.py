@@ -1,6 +1,7 @@
-"""Multi-host start-up shared by the launchers (`experiments.train`, `experiments.main`).
+"""Start-up shared by the launchers (`cfjax.experiments.train`, `cfjax.experiments.main`):
+the persistent compilation cache, multi-host start-up and one-line errors.
 
-Opt-in through the environment, read before any JAX computation:
+Multi-host start-up is opt-in through the environment, read before any JAX computation:
 
     CFJAX_DISTRIBUTED=1        start jax.distributed (unset, 0, false, no: one process)
     CFJAX_COORDINATOR=host:port  address of process 0's coordinator
@@ -17,6 +18,22 @@ from __future__ import annotations
 import os
 
 _TRUE, _FALSE = ("1", "true", "yes", "on"), ("", "0", "false", "no", "off")
+DEFAULT_CACHE = ".cache/jax"
+
+
+def enable_compilation_cache(directory: str | os.PathLike | None = None) -> str:
+    """Turn on JAX's persistent compilation cache in `directory` (default:
+    $JAX_COMPILATION_CACHE_DIR, else .cache/jax under the working directory) and return its
+    absolute path. Compiled programs are then written there and a later process that
+    compiles the same program (same shapes, flags and JAX version) loads it instead:
+    compiling the train steps, `plan` and the PDM score costs tens of CPU-seconds each."""
+    import jax
+
+    path = os.path.abspath(
+        directory or os.environ.get("JAX_COMPILATION_CACHE_DIR") or DEFAULT_CACHE
+    )
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path
 
 
 def _int_env(name: str, low: int) -> int | None:
@@ -78,7 +95,7 @@ def reported_errors() -> tuple[tuple[type[BaseException], ...], tuple[type[BaseE
     from cfjax.data.schema import DataError
     from cfjax.training import checkpoints as ck
     from cfjax.training import state as st
-    from cfjax.training.chainflow import ConfigChangedError, DataSetError
+    from cfjax.training.pipeline import ConfigChangedError, DataSetError
 
     usage = (
         DataSetError, DataError, ConfigChangedError, ck.RunFolderExistsError,

@@ -1,11 +1,13 @@
-"""ChainFlow-VLA's main job: data -> stage I -> stage II -> evaluation, from one RunConfig.
+"""ChainFlow-VLA's training pipeline: data -> stage I -> stage II -> evaluation, from one
+RunConfig.
 
-    train_and_evaluate(config)          # what `python -m experiments.train <name>` runs
+    train_and_evaluate(config)          # what `cfjax-train <name>` runs
 
 Run folder (default runs/<name>): config.json, stage1/ and stage2/ (each with checkpoints/,
 metrics.jsonl, tensorboard/), eval.json + eval.md (PDMS and sub-scores on the test split),
 pictures/*.png (BEV plots of chosen trajectories). Stage II starts from stage I's final
-parameters; a finished stage is not trained again on --resume.
+parameters; a finished stage is not trained again on --resume. `cfjax.load_planner` loads a
+trained run's planner back.
 """
 
 from __future__ import annotations
@@ -18,12 +20,9 @@ import warnings
 from collections.abc import Callable
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 from flax import nnx
-from tqdm.auto import tqdm
 
-from cfjax.data.loader import make_iterator, to_pdm_scene
+from cfjax.data.loader import make_iterator
 from cfjax.models import chainflow as cf
 from cfjax.training import checkpoints as ck
 from cfjax.training import evaluate as ev
@@ -32,17 +31,15 @@ from cfjax.training import objectives as obj
 from cfjax.training import state as st
 from cfjax.training.config import (
     DataConfig,
-    ModelConfig,
+    DataSetError,
     RunConfig,
     config_changes,
     determining_fields,
+    for_dataset,
 )
+from cfjax.training.evaluate import eval_scene_count
 
 # --- Data ----------------------------------------------------------------------------------
-
-
-class DataSetError(ValueError):
-    """The data set does not exist, is incomplete, or does not fit the run's config."""
 
 
 def _generate(cfg: DataConfig, path: pathlib.Path, in_process: bool) -> None:
@@ -123,16 +120,11 @@ def _split_scenes(manifest: dict, split: str) -> int:
     return scenes if isinstance(scenes, int) and not isinstance(scenes, bool) else 0
 
 
-def eval_scene_count(num_scenes: int, batch_size: int, available: int) -> int:
-    """Scenes `test_batches` yields: whole batches until `num_scenes` are covered, at most the
-    whole batches of the `available` scenes."""
-    return min(-(-num_scenes // batch_size), available // batch_size) * batch_size
-
-
 def check_dataset(config: RunConfig, manifest: dict) -> None:
     """Everything about the data set and the mesh that would otherwise fail at the first or
     the last step: splits present, enough scenes for one batch, batch divisible by the
-    processes and devices, the data set's BEV size and VLM width as the config says."""
+    processes and devices, the data set's BEV size and VLM width as the config says, a BEV
+    size the encoder's patch size divides."""
     from cfjax.data.schema import SCHEMA_VERSION
 
     path, t, e = pathlib.Path(config.data.path), config.train, config.eval
@@ -186,6 +178,7 @@ def check_dataset(config: RunConfig, manifest: dict) -> None:
             )
     if not manifest.get("bev_channels"):
         raise DataSetError(f"{path / 'manifest.json'} lists no bev_channels")
+    for_dataset(config.model, manifest)  # the encoder's patch size must divide the raster
     n = eval_scene_count(e.num_scenes, e.batch_size, scenes["test"])
     if n != e.num_scenes:
         warnings.warn(
@@ -199,194 +192,7 @@ def _largest_divisor_at_most(n: int, cap: int) -> int:
     return max(d for d in range(1, min(n, cap) + 1) if n % d == 0)
 
 
-def _tiny(channels: int, size: int, vlm_dim: int, flow_context: str) -> cf.ChainFlowConfig:
-    """The smallest model that has every part: for tests and smoke runs."""
-    from cfjax.models.chain import ChainConfig
-    from cfjax.models.encoder import EncoderConfig
-    from cfjax.models.flow import FlowConfig
-    from cfjax.models.scorer import ScorerConfig
-
-    d = 16
-    return cf.ChainFlowConfig(
-        encoder=EncoderConfig(
-            image_size=(size, size), patch_size=8, in_channels=channels, width=32, depth=1,
-            num_heads=2, num_registers=1, num_views=1, num_scene_tokens=4, d_model=d,
-            lora_rank=2,
-        ),
-        chain=ChainConfig(
-            d_model=d, d_ffn=32, num_heads=2, num_modes=4, num_refiner_layers=1,
-            refiner_num_heads=1, dropout_rate=0.1,
-        ),
-        flow=FlowConfig(
-            d_model=d, num_heads=2, d_ffn=32, num_blocks=1,
-            vlm_dim=d if flow_context == "bev" else vlm_dim,
-        ),
-        scorer=ScorerConfig(d_model=d, d_ffn=32, num_heads=1, num_layers=1),
-        flow_context=flow_context,
-        ddim_steps=2,
-        encoder_pretrained=True,
-    )  # fmt: skip
-
-
-def model_config(m: ModelConfig, manifest: dict) -> cf.ChainFlowConfig:
-    """The model for this data set (BEV channels, raster size, VLM width from its manifest)."""
-    world = manifest["world"]
-    channels = len(manifest["bev_channels"])
-    size = int(world["bev"]["size"])
-    vlm_dim = int(world["vlm_dim"])
-    if m.preset == "tiny":
-        cfg = _tiny(channels, size, vlm_dim, m.flow_context)
-    elif m.preset == "small":
-        cfg = cf.ChainFlowConfig.small(channels, size, vlm_dim, flow_context=m.flow_context)
-    else:
-        base = cf.ChainFlowConfig.paper()
-        patch = 14 if size % 14 == 0 else 8
-        cfg = dataclasses.replace(
-            base,
-            encoder=dataclasses.replace(
-                base.encoder, image_size=(size, size), patch_size=patch, in_channels=channels,
-                num_views=1,
-            ),
-            flow=dataclasses.replace(
-                base.flow, vlm_dim=base.flow.d_model if m.flow_context == "bev" else vlm_dim
-            ),
-            flow_context=m.flow_context,
-        )  # fmt: skip
-    patch = cfg.encoder.patch_size
-    if size % patch:
-        raise DataSetError(
-            f"the data set's BEV size {size} is not a multiple of the {m.preset!r} preset's "
-            f"patch size {patch}; use a data set with --data.bev-size a multiple of {patch}"
-        )
-    chain, flow, enc = cfg.chain, cfg.flow, cfg.encoder
-    if m.num_modes is not None:
-        chain = dataclasses.replace(chain, num_modes=m.num_modes)
-    if m.num_refiner_layers is not None:
-        chain = dataclasses.replace(chain, num_refiner_layers=m.num_refiner_layers)
-    if m.dit_blocks is not None:
-        flow = dataclasses.replace(flow, num_blocks=m.dit_blocks)
-    flow = dataclasses.replace(
-        flow,
-        space=m.flow_space,
-        use_proposal_tokens=m.use_proposal_tokens,
-        remat=m.remat_dit,
-        prediction=m.flow_prediction,
-    )
-    enc = dataclasses.replace(enc, lora_rank=m.lora_rank)
-    if m.d_model is not None and m.d_model != enc.d_model:
-        raise ValueError(
-            f"--model.d-model {m.d_model}: the {m.preset!r} preset's width is {enc.d_model}; "
-            "leave --model.d-model unset and choose --model.preset instead"
-        )
-    return dataclasses.replace(
-        cfg, encoder=enc, chain=chain, flow=flow, use_flow=m.use_flow, dtype=m.compute_dtype
-    )
-
-
-# --- Evaluation ----------------------------------------------------------------------------
-
-
-def test_batches(config: RunConfig, num_scenes: int):
-    """Unshuffled test batches covering the first `num_scenes` scenes (last batch dropped if
-    partial, so every batch has the static shape)."""
-    path = pathlib.Path(config.data.path) / "test"
-    it = make_iterator(
-        str(path), config.eval.batch_size, shuffle=False, num_epochs=1, drop_remainder=True,
-        on_bad_scene=_bad_scenes(config.data),
-    )  # fmt: skip
-    n = 0
-    for batch in it:
-        if n >= num_scenes:
-            break
-        n += len(batch["scene_id"])
-        yield batch
-
-
-@functools.partial(jax.jit, static_argnums=(0, 3))
-def _plan_jit(graphdef, state, batch, num_steps):
-    return cf.plan(graphdef, state, batch, num_steps)
-
-
-def _device_batch(batch: dict) -> dict:
-    return {k: jnp.asarray(v) for k, v in batch.items()}
-
-
-def evaluate_model(
-    config: RunConfig,
-    graphdef: nnx.GraphDef,
-    state: nnx.State,
-    num_scenes: int,
-    num_steps: int | None = None,
-    keep_examples: int = 0,
-    desc: str = "eval",
-) -> tuple[dict[str, float], list[dict]]:
-    """Mean PDMS and sub-scores of `plan` over the test split, plus a few examples to draw."""
-    num_steps = num_steps or config.eval.ddim_steps
-    per_scene: dict[str, list[np.ndarray]] = {k: [] for k in ev.SUBSCORES}
-    examples: list[dict] = []
-    batches = list(test_batches(config, num_scenes))
-    for batch in tqdm(batches, desc=desc, leave=False, disable=jax.process_index() != 0):
-        dev = _device_batch(batch)
-        out = _plan_jit(graphdef, state, dev, num_steps)
-        scores = ev.score_trajectories(to_pdm_scene(dev), out.trajectory)
-        for k in ev.SUBSCORES:
-            per_scene[k].append(scores[k])
-        for i in range(min(len(batch["scene_id"]), keep_examples - len(examples))):
-            examples.append({
-                "scene": {k: np.asarray(v[i]) for k, v in batch.items()},
-                "proposals": np.asarray(out.proposals[i]),
-                "candidates": np.asarray(out.candidates[i]),
-                "chosen": np.asarray(out.trajectory[i]),
-                "pdms": float(scores["pdms"][i]),
-            })  # fmt: skip
-    return ev.summarize({k: np.concatenate(v) for k, v in per_scene.items()}), examples
-
-
-def evaluate_constant_velocity(config: RunConfig, num_scenes: int) -> dict[str, float]:
-    per_scene: dict[str, list[np.ndarray]] = {k: [] for k in ev.SUBSCORES}
-    for batch in test_batches(config, num_scenes):
-        dev = _device_batch(batch)
-        scores = ev.score_trajectories(to_pdm_scene(dev), ev.constant_velocity(dev["ego_status"]))
-        for k in ev.SUBSCORES:
-            per_scene[k].append(scores[k])
-    return ev.summarize({k: np.concatenate(v) for k, v in per_scene.items()})
-
-
-def draw_examples(examples: list[dict], folder: pathlib.Path, tag: str) -> list[str]:
-    """BEV pictures like the paper's figures: expert green, AR proposals grey, refined
-    candidates cyan, chosen red."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from cfjax.viz import draw_scene
-
-    folder.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for i, ex in enumerate(examples):
-        fig, ax = plt.subplots(figsize=(4.5, 5.2))
-        same = np.allclose(ex["candidates"], ex["proposals"])
-        draw_scene(
-            ax, ex["scene"], proposals=ex["proposals"],
-            candidates=None if same else ex["candidates"], chosen=ex["chosen"],
-        )  # fmt: skip
-        ax.set_xlabel(f"{tag}: PDMS {100 * ex['pdms']:.1f}", fontsize=8)
-        ax.legend(loc="lower right", fontsize=6)
-        fig.tight_layout()
-        path = folder / f"{tag}_{i:02d}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(str(path))
-    return paths
-
-
 # --- Training ------------------------------------------------------------------------------
-
-
-def _bad_scenes(data: DataConfig) -> str:
-    """The loader's `on_bad_scene` for --data.skip-bad-scenes."""
-    return "skip" if data.skip_bad_scenes else "raise"
 
 
 def stage_identity(config: RunConfig, manifest: dict, stage: int) -> dict:
@@ -398,6 +204,7 @@ def stage_identity(config: RunConfig, manifest: dict, stage: int) -> dict:
         "schema_version": manifest.get("schema_version"),
         "splits": {k: _split_scenes(manifest, k) for k in sorted(manifest.get("splits", {}))},
         "bev_size": world.get("bev", {}).get("size"),
+        "bev_channels": manifest.get("bev_channels"),
         "vlm_dim": world.get("vlm_dim"),
     }
     return {"stage": stage, "fields": determining_fields(config, stage), "dataset": dataset}
@@ -423,13 +230,15 @@ def _stage_spec(
         return make_iterator(
             str(pathlib.Path(config.data.path) / "train"), t.batch_size // count,
             seed=t.seed + stage, shard_index=process, shard_count=count,
-            num_threads=config.data.num_threads, on_bad_scene=_bad_scenes(config.data),
+            num_threads=config.data.num_threads, on_bad_scene=config.data.on_bad_scene,
         )  # fmt: skip
 
     def validate(graphdef, params, frozen):
         state = nnx.merge_state(params, frozen)
         n = min(config.eval.num_scenes, 4 * config.eval.batch_size)
-        summary, _ = evaluate_model(config, graphdef, state, n, desc=f"validate stage {stage}")
+        summary = ev.evaluate_model(
+            config, graphdef, state, n, desc=f"validate stage {stage}"
+        ).summary
         return {"val_pdms": summary["pdms"], **{f"val_{k}": v for k, v in summary.items()}}
 
     return loop.StageSpec(
@@ -439,19 +248,11 @@ def _stage_spec(
         loss_fn=functools.partial(loss, online_targets=online),
         make_data=make_data,
         total_steps=steps,
-        global_batch=t.batch_size,
+        train=t,
+        stage=stage,
         validate=validate,
         init_params=init_params,
-        base_lr=t.base_lr,
-        weight_decay=t.weight_decay,
-        warmup_fraction=t.warmup_fraction,
-        seed=t.seed + 10 * stage,
-        log_every=t.log_every,
-        checkpoint_every=t.checkpoint_every,
-        keep_checkpoints=t.keep_checkpoints,
-        fsdp=t.fsdp,
         config=stage_identity(config, manifest or {}, stage),
-        validate_every=t.eval_every,
         allow_config_change=allow_config_change,
     )
 
@@ -479,12 +280,12 @@ def train_stages(
     run_dir: pathlib.Path,
     manifest: dict,
     stage_one: loop.StageResult | None,
-    allow_config_change: bool = False,
 ) -> tuple[loop.StageResult, loop.StageResult | None, cf.ChainFlowConfig]:
-    """Stage I (unless given), then stage II if the model has a Flow."""
-    model_cfg = model_config(config.model, manifest)
+    """Stage I (unless given), then stage II if the model has a Flow. Returns both results
+    and the model config for the data set (`for_dataset`)."""
+    model_cfg = for_dataset(config.model, manifest)
     cfg1 = dataclasses.replace(model_cfg, use_flow=False)
-    kw = {"manifest": manifest, "allow_config_change": allow_config_change}
+    kw = {"manifest": manifest, "allow_config_change": config.allow_config_change}
     if stage_one is None:
         spec1 = _stage_spec(config, cfg1, 1, config.train.stage1_steps, **kw)
         stage_one = loop.run_stage(spec1, run_dir / "stage1")
@@ -527,47 +328,107 @@ def check_config_change(
     )
 
 
-def prepare(
-    config: RunConfig,
-    resume: bool,
-    overwrite: bool,
-    allow_config_change: bool = False,
-    how: str = "--overwrite",
-) -> tuple[pathlib.Path, dict]:
-    """Everything before step 1: the run folder (--resume / --overwrite rules, a changed
-    config refused), the data set (generated if allowed), its checks, both stages' model
-    configs; then config.json. Returns (run folder, manifest)."""
+def prepare(config: RunConfig, how: str = "--overwrite") -> tuple[pathlib.Path, dict]:
+    """Everything before step 1: the run folder (`config.resume` / `config.overwrite` rules,
+    a changed config refused unless `config.allow_config_change`), the data set (generated if
+    allowed), its checks and the model for it; then config.json, with the model as built
+    for the data set (what `cfjax.load_planner` rebuilds). Returns (run folder, manifest)."""
     run_dir = pathlib.Path(config.run_dir)
     had_checkpoints = any(run_dir.rglob("checkpoints/*")) if run_dir.is_dir() else False
-    if resume and had_checkpoints and not overwrite:
-        check_config_change(run_dir, config, allow_config_change, how)
-    run_dir = ck.prepare_run_folder(config.run_dir, resume, overwrite)
+    if config.resume and had_checkpoints and not config.overwrite:
+        check_config_change(run_dir, config, config.allow_config_change, how)
+    run_dir = ck.prepare_run_folder(config.run_dir, config.resume, config.overwrite)
     manifest = ensure_dataset(config.data)
     check_dataset(config, manifest)
-    model_config(config.model, manifest)
-    if jax.process_index() == 0:
-        ck.save_json(run_dir / "config.json", dataclasses.asdict(config))
+    write_config(run_dir, config, manifest)
     return run_dir, manifest
 
 
-def train_and_evaluate(
-    config: RunConfig, resume: bool = False, overwrite: bool = False,
-    allow_config_change: bool = False,
-) -> dict:  # fmt: skip
-    """Train both stages of `config`, evaluate on the test split, write the report."""
-    run_dir, manifest = prepare(config, resume, overwrite, allow_config_change)
-    stage_one, stage_two, model_cfg = train_stages(
-        config, run_dir, manifest, None, allow_config_change
-    )
+def write_config(run_dir: pathlib.Path, config: RunConfig, manifest: dict) -> None:
+    """The run folder's config.json (process 0): `config` with the model as built for the
+    data set (`for_dataset`), what `load_planner` rebuilds the model from."""
+    if jax.process_index() == 0:
+        built = dataclasses.replace(config, model=for_dataset(config.model, manifest))
+        pathlib.Path(run_dir).mkdir(parents=True, exist_ok=True)
+        ck.save_json(pathlib.Path(run_dir) / "config.json", dataclasses.asdict(built))
+
+
+def train_and_evaluate(config: RunConfig) -> dict:
+    """Train both stages of `config`, evaluate on the test split, write the report
+    (eval.json, eval.md, pictures/). Returns {config.name: summary}."""
+    run_dir, manifest = prepare(config)
+    stage_one, stage_two, _ = train_stages(config, run_dir, manifest, None)
     final = stage_two or stage_one
     state = nnx.merge_state(final.params, final.frozen)
-    summary, examples = evaluate_model(
+    result = ev.evaluate_model(
         config, final.graphdef, state, config.eval.num_scenes,
         keep_examples=config.eval.num_pictures, desc="test",
     )  # fmt: skip
-    results = {config.name: summary}
+    results = {config.name: result.summary}
     if jax.process_index() == 0:
         table = ev.write_report(run_dir, results)
-        draw_examples(examples, run_dir / "pictures", config.name)
+        ev.draw_examples(result.examples, run_dir / "pictures", config.name)
         print(table)
     return results
+
+
+# --- Loading a trained planner ---------------------------------------------------------------
+
+
+def load_planner(
+    run_dir: str | pathlib.Path, step: int | None = None
+) -> tuple[nnx.GraphDef, nnx.State, RunConfig]:
+    """The trained planner of a run folder: (graphdef, state, config), ready for
+    `cfjax.models.chainflow.plan(graphdef, state, batch)`.
+
+    run_dir: a folder `train_and_evaluate` wrote (config.json, stage1/, stage2/). The
+    newest stage with a checkpoint is loaded: stage II (Chain + Flow + scorer) if there is
+    one, else stage I (no Flow). step: that stage's checkpoint step; None: the best by
+    validation PDMS, else the newest. config: the run's RunConfig, its `model` the
+    ChainFlowConfig of the loaded parameters (built for the run's data set; `use_flow`
+    False for a stage-I planner). The state is placed on the first local device. Needs no
+    data set.
+    """
+    from cfjax.training.config import config_from_dict
+
+    run_dir = pathlib.Path(run_dir)
+    path = run_dir / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path} does not exist: load_planner needs a run folder written by "
+            "cfjax-train / train_and_evaluate (config.json, stage1/, stage2/)"
+        )
+    try:
+        config = config_from_dict(json.loads(path.read_text()))
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"{path} does not hold a RunConfig of this cfjax ({err})") from err
+    stages = [s for s in (2, 1) if _checkpoint_steps(run_dir / f"stage{s}" / "checkpoints")]
+    if not stages:
+        raise FileNotFoundError(
+            f"{run_dir} has no checkpoint in stage1/checkpoints or stage2/checkpoints; train "
+            f"it first (cfjax-train {config.name} --workdir {run_dir})"
+        )
+    stage = stages[0]
+    model = config.model if stage == 2 else dataclasses.replace(config.model, use_flow=False)
+    abstract = nnx.eval_shape(lambda: cf.ChainFlow(model, rngs=nnx.Rngs(0)))
+    graphdef, abstract_state = nnx.split(abstract)
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    target = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract_state
+    )
+    checkpointer = ck.Checkpointer(run_dir / f"stage{stage}" / "checkpoints")
+    try:
+        if step is not None and step not in checkpointer.steps():
+            raise FileNotFoundError(
+                f"{checkpointer.directory} has no step {step}; it has {checkpointer.steps()}"
+            )
+        state = checkpointer.restore_params(step, target)
+    finally:
+        checkpointer.close()
+    return graphdef, state, dataclasses.replace(config, model=model)
+
+
+def _checkpoint_steps(folder: pathlib.Path) -> list[int]:
+    if not folder.is_dir():
+        return []
+    return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit())

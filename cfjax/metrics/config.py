@@ -1,0 +1,51 @@
+"""`PDMConfig`: the PDM scorer's constants and the performance settings of its culls."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from cfjax.metrics.tracker import TrackerParams
+
+
+@dataclasses.dataclass(frozen=True)
+class PDMConfig:
+    """Scorer constants; the defaults are NAVSIM v1.1's `PDMScorerConfig`.
+
+    `nan_relative_angle`: nuPlan's relative angle of an agent, as computed: arccos of the dot
+    product of the heading and the unit vector to the agent, which can round to
+    1.0000000000000002 for an agent exactly on the ego's heading line. arccos is then NaN
+    and the agent is neither ahead nor behind: for TTC it goes onto the ignore list for good
+    outside a risky area (TTC = 1 where a robust angle gives 0), for NC it is not behind.
+    NAVSIM scores this way, so it is the default; False clips the dot product to [-1, 1].
+    """
+
+    tracker: TrackerParams = TrackerParams()
+    weight_progress: float = 5.0
+    weight_ttc: float = 5.0
+    weight_comfort: float = 2.0
+    weight_ddc: float = 0.0
+    collision_stopped_speed: float = 5e-2  # m/s, <= is stopped (ego and track)
+    ttc_stopped_speed: float = 5e-3  # m/s, < skips TTC
+    ttc_future_steps: tuple[int, ...] = (0, 3, 6, 9)
+    progress_threshold: float = 5.0  # m, strict >
+    ddc_horizon_steps: int = 10
+    ddc_compliance: float = 2.0  # m
+    ddc_violation: float = 6.0  # m
+    ahead_deg: float = 30.0
+    behind_deg: float = 150.0
+    static_collision_score: float = 0.5
+    nan_relative_angle: bool = True
+    # Performance only (results are exact either way, see `areas.ego_areas_batch`): per
+    # window of 41 / cull_windows steps, the polygon rings tested after the bounding-box cull
+    # and the edges tested after the edge cull (`areas._window_areas`); None tests every ring
+    # / every edge of those. Windows over budget (at most second_chance_fraction of them) are
+    # redone with the second-chance budget.
+    polygons_per_window: int | None = 8
+    edges_per_window: int | None = None
+    cull_windows: int = 4
+    second_chance_polygons: int = 16
+    second_chance_edges: int | None = None
+    second_chance_fraction: float = 0.05
+    # NC / TTC test only the agents that can meet a proposal of the scene, at most this many
+    # per scene (None: every agent); see `collisions.collisions_batch`.
+    agents_per_scene: int | None = 8
