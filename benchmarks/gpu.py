@@ -46,7 +46,8 @@ from cfjax.training import pipeline  # noqa: E402
 @dataclasses.dataclass
 class Args:
     reduced: bool = False
-    """Tiny model, batch 2, 64 VLM tokens, 4 x 8 PDM candidates: for the CPU test."""
+    """Tiny model, batch 2, 64 VLM tokens, 4 x 8 PDM candidates, float32 train step only:
+    for the CPU test."""
     repeats: int = 3
     """Timed calls per row (after one warm-up)."""
     out: pathlib.Path | None = None
@@ -63,10 +64,13 @@ class Sizes:
     pdm_scenes: int
     pdm_candidates: int
     data_scenes: int
+    train_dtypes: tuple[str, ...]
 
 
-FULL = Sizes("paper", 8, (1, 8), 2800, 4, 64, 64, 64)
-REDUCED = Sizes("tiny", 2, (1, 2), 64, 2, 4, 8, 8)
+FULL = Sizes("paper", 8, (1, 8), 2800, 4, 64, 64, 64, ("float32", "bfloat16"))
+# The reduced run skips the bfloat16 train step: on CPU its compile (the PDM score inside the
+# step) costs minutes, and bfloat16 training is covered by tests/test_bf16.py.
+REDUCED = Sizes("tiny", 2, (1, 2), 64, 2, 4, 8, 8, ("float32",))
 
 
 def _dataset(sizes: Sizes, folder: pathlib.Path):
@@ -85,7 +89,7 @@ def _dataset(sizes: Sizes, folder: pathlib.Path):
 def train_rows(sizes: Sizes, config, manifest, repeats: int) -> list[dict]:
     train_bench.PRESETS.setdefault("tiny", tiny_model)
     rows = []
-    for dtype in ("float32", "bfloat16"):
+    for dtype in sizes.train_dtypes:
         row = train_bench.bench(
             config, manifest, sizes.preset, 2, sizes.train_batch, True, repeats, dtype
         )

@@ -119,7 +119,7 @@ opt_state = tx.init(flow_params)
 def flow_step(flow_params, opt_state, idx, key):
     k_t, k_eps = jax.random.split(key)
     proposals = proposals_train[idx]
-    context = jax.tree.map(lambda x: x[idx], context_train)
+    context = context_train.take(idx)
     t = diffusion.sample_timesteps(k_t, idx.shape[0], config.flow.num_train_timesteps)
     noise = jax.random.normal(k_eps, proposals.shape)
 

@@ -166,21 +166,23 @@ def leaf_paths(state) -> list[str]:
 
 
 def shift_invariant(path: str, size: int) -> slice | None:
-    """The query and key parts of a fused attention in-projection bias (entries 0:2D of a
-    (3 D,) qkv bias, along the last axis).
+    """The query and key parts of a fused attention in-projection (entries 0:2D along the
+    last axis of a (..., 3 D) qkv bias or kernel).
 
     Softmax is invariant to adding one constant to every logit of a query, so the loss does
     not depend on the key bias: its gradient is 0 in exact arithmetic and rounding noise in
     float32. The query bias b_q moves logit j by b_q . k_j, so its gradient is
     sum_j g_j (k_j - mean k): near 0 where a layer's keys are nearly equal, as the tiny
-    scorer's candidates are after a few steps. AdamW divides the gradient by its own running
+    scorer's candidates are after a few steps; the query and key kernels' gradients carry
+    the same factor. AdamW divides the gradient by its own running
     RMS, so that noise moves the parameter by up to one learning rate per step in a
     direction set by rounding alone: two correct runs that reduce in a different order agree
     on these entries only to ~ the sum of the learning rates (measured: key biases up to
-    1.0e-4 after 2 steps of lr <= 7.1e-4; the scorer's query bias 6.5e-5 once its layers were
-    stacked and scanned; every other parameter agrees to ~5e-7).
+    1.0e-4 after 2 steps of lr <= 7.1e-4; once the layers were stacked and scanned, the
+    scorer's self-attention query bias 6.5e-5 and query kernel 9.6e-5 after 6 steps with a
+    learning-rate sum of 2.1e-3; every other parameter agrees to < 1e-5).
     """
-    if ("in_proj" in path or "qkv" in path) and "bias" in path and size % 3 == 0:
+    if ("in_proj" in path or "qkv" in path) and size % 3 == 0:
         return slice(0, 2 * size // 3)
     return None
 
@@ -189,14 +191,14 @@ def assert_params_close(
     got: list[np.ndarray], want: list[np.ndarray], paths: list[str], rtol: float,
     atol: float, lr_sum: float,
 ) -> None:  # fmt: skip
-    """Every parameter to (rtol, atol), except query and key biases (`shift_invariant`), which
+    """Every parameter to (rtol, atol), except query and key projections (`shift_invariant`), which
     must agree to 2 * lr_sum (each run moves them by at most about lr_sum)."""
     assert len(got) == len(want) == len(paths)
     for g, w, path in zip(got, want, paths):
         g, w = np.array(g, np.float64), np.array(w, np.float64)
         assert g.shape == w.shape, path
-        # a bias is (3 D,), or (L, 3 D) for L layers stacked for a scan
-        key = shift_invariant(path, w.shape[-1]) if w.ndim in (1, 2) else None
+        # a bias is (3 D,) and a kernel (D, 3 D), with a leading L for stacked layers
+        key = shift_invariant(path, w.shape[-1]) if w.ndim >= 1 else None
         if key is not None:
             assert np.max(np.abs(g[..., key] - w[..., key])) <= 2 * lr_sum, path
             g[..., key] = w[..., key]

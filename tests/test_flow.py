@@ -369,3 +369,22 @@ def test_sample_prediction_starts_as_the_identity_and_trains_on_y0():
     np.testing.assert_allclose(out1, rand.decode(y0, x["proposals"]), atol=1e-4)
     with pytest.raises(ValueError, match="prediction"):
         FlowConfig(prediction="v")
+
+
+def test_flow_context_take_selects_samples_on_each_fields_batch_axis():
+    from cfjax.models.flow import FlowContext
+
+    rng = np.random.default_rng(0)
+    nb, b, length, h, hd, d = 2, 5, 3, 2, 4, 6
+    ctx = FlowContext(
+        keys=jnp.asarray(rng.standard_normal((nb, b, length, h, hd)), jnp.float32),
+        values=jnp.asarray(rng.standard_normal((nb, b, length, h, hd)), jnp.float32),
+        pooled=jnp.asarray(rng.standard_normal((b, d)), jnp.float32),
+        mask=jnp.asarray(rng.random((b, length)) > 0.5),
+    )
+    idx = jnp.asarray([4, 0, 0])
+    sub = ctx.take(idx).validate()
+    np.testing.assert_array_equal(sub.keys, np.asarray(ctx.keys)[:, [4, 0, 0]])
+    np.testing.assert_array_equal(sub.values, np.asarray(ctx.values)[:, [4, 0, 0]])
+    np.testing.assert_array_equal(sub.pooled, np.asarray(ctx.pooled)[[4, 0, 0]])
+    np.testing.assert_array_equal(sub.mask, np.asarray(ctx.mask)[[4, 0, 0]])

@@ -21,7 +21,7 @@ def test_gpu_benchmark_runs_reduced_on_cpu(tmp_path):
     result = json.loads(out.read_text())
     assert result["environment"]["commit"], result["environment"]
     train = result["train_step"]
-    assert [r["compute_dtype"] for r in train] == ["float32", "bfloat16"]
+    assert [r["compute_dtype"] for r in train] == list(result["sizes"]["train_dtypes"])
     assert all(r["online_pdm_targets"] and r["stage"] == 2 for r in train)
     assert all(r["step_s_median"] > 0 and r["compile_s"] > 0 for r in train)
     assert [r["batch"] for r in result["plan"]] == list(result["sizes"]["plan_batches"])

@@ -369,6 +369,16 @@ class FlowContext:
             raise ValueError("FlowContext.keys: got 0 blocks, wanted >= 1")
         return self
 
+    def take(self, index: Int[Array, " N"]) -> FlowContext:
+        """The context of the samples `index` (N,): keys / values carry the batch on axis 1
+        (the block axis leads, for the scan over blocks), pooled / mask on axis 0."""
+        return FlowContext(
+            keys=self.keys[:, index],
+            values=self.values[:, index],
+            pooled=self.pooled[index],
+            mask=self.mask[index],
+        )
+
 
 @struct.dataclass
 class FlowTrainOutput:
