@@ -85,7 +85,12 @@ def test_jax_matches_the_oracle_on_synthetic_world_scenes():
     even = (np.arange(len(records)) % 2 == 0)[:, None, None]
     cands = np.stack([expert, np.where(even, slow, swerve)], 1)  # (12, 2, 8, 3)
     result = _score(scene, jnp.asarray(cands))
-    fields = {n: np.asarray(getattr(scene, n)) for n in scene.__dataclass_fields__}
+    # optional fields (polygon_object) are None for the world's one-ring polygons
+    fields = {
+        n: np.asarray(getattr(scene, n))
+        for n in scene.__dataclass_fields__
+        if getattr(scene, n) is not None
+    }
     for i in range(len(records)):
         one = {k: v[i] for k, v in fields.items()}
         for j in range(cands.shape[1]):
