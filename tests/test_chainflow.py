@@ -246,3 +246,37 @@ def test_stage_one_trains_lora_and_heads_only():
     assert cf.trainable_filter(config, 2) is nnx.Param
     not_pretrained = dataclasses.replace(config, encoder_pretrained=False)
     assert cf.trainable_filter(not_pretrained, 1) is nnx.Param
+
+
+def test_flow_context_chooses_what_the_flow_reads():
+    """ "bev+vlm" sets the Flow's scene_tokens; its plan depends on both the scene tokens and
+    the VLM states, where "bev" ignores the VLM states; bad values are named."""
+    both = small_config(flow_context="bev+vlm")
+    assert both.flow.scene_tokens and not small_config().flow.scene_tokens
+    assert not dataclasses.replace(both, flow_context="vlm").flow.scene_tokens
+    with pytest.raises(ValueError, match=r"flow_context: got 'vlm\+bev'"):
+        small_config(flow_context="vlm+bev")
+    model = random_model(both, 5)
+    graphdef, state = nnx.split(model)
+    batch = fake_batch(2, both, seed=2)
+    d, n = both.encoder.d_model, both.encoder.num_output_tokens
+    scene = jnp.asarray(np.random.default_rng(0).standard_normal((2, n, d)), jnp.float32)
+    noise = cf.eval_noise(batch["scene_id"], both.num_modes, 8)
+
+    @jax.jit
+    def candidates(s, scene, vlm):
+        out = nnx.merge(graphdef, s).plan_from_tokens(
+            scene, batch["ego_status"], noise, 2, vlm, batch["vlm_mask"]
+        )
+        return out.candidates - out.proposals  # the Flow's part
+
+    base = candidates(state, scene, batch["vlm_hidden"])
+    assert not np.allclose(candidates(state, scene, batch["vlm_hidden"] + 1.0), base, atol=1e-4)
+    other_scene = candidates(state, scene + 1.0, batch["vlm_hidden"])
+    assert not np.allclose(other_scene, base, atol=1e-4)
+    # a plan without the VLM states is refused, naming them
+    no_vlm = {k: v for k, v in batch.items() if k not in ("vlm_hidden", "vlm_mask")}
+    with pytest.raises(ValueError, match="vlm_hidden"):
+        cf.check_plan_batch(both, no_vlm)
+    bev = cf.ChainFlowConfig.small(BEV_CHANNELS, BEV_SIZE, VLM_DIM, flow_context="bev")
+    cf.check_plan_batch(bev, no_vlm)

@@ -513,6 +513,31 @@ def test_paired_difference_by_hand(tmp_path):
     assert "ΔPDMS" not in ev.markdown_table({"base": base.summary})
 
 
+def test_decision_summary_and_extra_columns_by_hand():
+    from cfjax.world.scenes import FACTS
+
+    red, closed = FACTS.index("red_light"), FACTS.index("closed_exit")
+    fact = np.array([red, red, red, red, closed, closed])
+    correct = np.array([True, False, True, True, False, False])
+    out = ev.decision_summary(correct, fact)
+    assert out["decision"] == pytest.approx(3 / 6)
+    assert out["decision_red_light"] == pytest.approx(3 / 4)
+    assert out["decision_closed_exit"] == 0.0 and "decision_hazard" not in out
+    row = {k: 0.5 for k in ev.SUBSCORES} | {"tlc": 1.0, "crc": 0.25, "extended": 0.125}
+    table = ev.markdown_table({"a": row | out, "b": row | out})
+    head = table.splitlines()[0]
+    assert (
+        head.index("C |")
+        < head.index("TLC")
+        < head.index("ext. PDMS")
+        < head.index("decision acc.")
+        < head.index("acc. closed exit")
+    )
+    assert "| 100.00 | 25.00 | 12.50 | 50.00 | 0.00 | 75.00 |" in table.splitlines()[2]
+    # a column only some rows have is left out
+    assert "TLC" not in ev.markdown_table({"a": row, "b": {k: 0.5 for k in ev.SUBSCORES}})
+
+
 # --- Packaging --------------------------------------------------------------------------------
 
 

@@ -388,3 +388,77 @@ def test_flow_context_take_selects_samples_on_each_fields_batch_axis():
     np.testing.assert_array_equal(sub.values, np.asarray(ctx.values)[:, [4, 0, 0]])
     np.testing.assert_array_equal(sub.pooled, np.asarray(ctx.pooled)[[4, 0, 0]])
     np.testing.assert_array_equal(sub.mask, np.asarray(ctx.mask)[[4, 0, 0]])
+
+
+def _scene_context_inputs(cfg: FlowConfig, b=2, n=5, length=6, k=3, seed=0):
+    rng = np.random.default_rng(seed)
+    f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+    return {
+        "noisy": f32(rng.standard_normal((b, k, cfg.num_poses, 3))),
+        "t": jnp.asarray(rng.integers(0, 1000, b), jnp.int32),
+        "ego_status": f32(rng.standard_normal((b, 11))),
+        "vlm": f32(rng.standard_normal((b, length, cfg.vlm_dim))),
+        "mask": jnp.asarray(np.arange(length)[None] < np.array([[length], [length - 2]])),
+        "scene": f32(rng.standard_normal((b, n, cfg.d_model))),
+    }
+
+
+def test_bev_plus_vlm_context_puts_the_scene_tokens_before_the_vlm_tokens():
+    import dataclasses
+
+    cfg = dataclasses.replace(SMALL, scene_tokens=True)
+    flow = randomized(cfg, seed=3)
+    x = _scene_context_inputs(cfg)
+    b, n, length = x["scene"].shape[0], x["scene"].shape[1], x["vlm"].shape[1]
+    ctx = flow.encode_context(x["vlm"], x["mask"], scene=x["scene"]).validate()
+    assert ctx.keys.shape == (cfg.num_blocks, b, n + length, cfg.num_heads, cfg.head_dim)
+    # scene tokens are always valid; the VLM mask follows them
+    np.testing.assert_array_equal(ctx.mask[:, :n], True)
+    np.testing.assert_array_equal(ctx.mask[:, n:], x["mask"])
+    # each part's keys are the blocks' projections of that part alone
+    vlm = jnp.where(x["mask"][..., None], x["vlm"], 0.0)  # padding is zeroed before use
+    tokens = jnp.concatenate([flow.scene_proj(x["scene"]), flow.vlm_proj(vlm)], axis=1)
+    for i in range(cfg.num_blocks):
+        k, v = layer_at(flow.blocks, i).cross_attn.project_kv(tokens)
+        np.testing.assert_allclose(ctx.keys[i], k, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(ctx.values[i], v, rtol=1e-5, atol=1e-5)
+    valid = np.asarray(ctx.mask, np.float32)[..., None]
+    pooled = (np.asarray(tokens) * valid).sum(1) / valid.sum(1)
+    np.testing.assert_allclose(ctx.pooled, pooled, rtol=1e-5, atol=1e-5)
+    # NaN in the VLM padding does not reach the context
+    vlm = jnp.where(x["mask"][..., None], x["vlm"], jnp.nan)
+    again = flow.encode_context(vlm, x["mask"], scene=x["scene"])
+    np.testing.assert_allclose(again.keys, ctx.keys, rtol=1e-6, atol=1e-6)
+    # the scene is needed exactly when the config says so
+    with pytest.raises(ValueError, match="scene_tokens"):
+        flow.encode_context(x["vlm"], x["mask"])
+    with pytest.raises(ValueError, match=r"scene: got \(2, 5, 7\)"):
+        flow.encode_context(x["vlm"], x["mask"], scene=x["scene"][..., :7])
+    with pytest.raises(ValueError, match="scene_tokens is False"):
+        randomized(SMALL).encode_context(x["vlm"], x["mask"], scene=x["scene"])
+
+
+def test_bev_plus_vlm_denoiser_is_invariant_to_the_order_of_context_tokens():
+    """Cross-attention has no positions on the keys: permuting the scene tokens, or the valid
+    VLM tokens, leaves every mode's prediction unchanged; the gradient reaches neither the
+    scene tokens nor the VLM states (the Flow does not train what made them)."""
+    import dataclasses
+
+    cfg = dataclasses.replace(SMALL, scene_tokens=True)
+    flow = randomized(cfg, seed=4)
+    x = _scene_context_inputs(cfg)
+
+    def predict(scene, vlm):
+        ctx = flow.encode_context(vlm, x["mask"], scene=scene)
+        return flow.denoise(x["noisy"], x["t"], x["ego_status"], ctx)
+
+    base = predict(x["scene"], x["vlm"])
+    perm = np.random.default_rng(1).permutation(x["scene"].shape[1])
+    np.testing.assert_allclose(predict(x["scene"][:, perm], x["vlm"]), base, rtol=2e-5, atol=2e-5)
+    vlm_perm = jnp.asarray(x["vlm"]).at[:, :2].set(x["vlm"][:, 1::-1])  # 2 valid tokens swapped
+    np.testing.assert_allclose(predict(x["scene"], vlm_perm), base, rtol=2e-5, atol=2e-5)
+    # the scene tokens matter: a different scene changes the prediction
+    assert not np.allclose(predict(x["scene"] + 1.0, x["vlm"]), base, atol=1e-3)
+    grads = jax.grad(lambda s, v: jnp.sum(predict(s, v) ** 2), argnums=(0, 1))(x["scene"], x["vlm"])
+    np.testing.assert_array_equal(grads[0], 0.0)
+    np.testing.assert_array_equal(grads[1], 0.0)

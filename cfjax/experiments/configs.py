@@ -91,8 +91,8 @@ def with_model(model: ChainFlowConfig, **changes) -> ChainFlowConfig:
             parts.setdefault(part, {})[field] = value
         else:
             top[key] = value
-    for part, fields in parts.items():
-        top[part] = dataclasses.replace(getattr(model, part), **fields)
+    for part, fields in parts.items():  # on top of a whole part given as well
+        top[part] = dataclasses.replace(top.get(part, getattr(model, part)), **fields)
     if top.get("flow_context") == "bev":  # the Flow reads the scene tokens, of width d_model
         flow = top.get("flow", model.flow)
         top["flow"] = dataclasses.replace(flow, vlm_dim=model.encoder.d_model)
@@ -103,10 +103,14 @@ def with_model(model: ChainFlowConfig, **changes) -> ChainFlowConfig:
 
 
 def _quickstart() -> RunConfig:
+    # 1000 test scenes and 200 twin pairs: a paired PDMS difference of about 1 point, and a
+    # decision accuracy 10 points above the blind 50 %, are then beyond 2 standard errors.
     return RunConfig(
         name="quickstart",
         description="CPU, synthetic world: stage I then stage II of the small model.",
+        data=DataConfig(test_scenes=1000, twin_pairs=200),
         model=small_model(),
+        eval=EvalConfig(num_scenes=1000, batch_size=40),
     )
 
 
@@ -180,7 +184,15 @@ def _registry() -> dict[str, RunConfig]:
             "Table 3: Chain + DiT conditioned on BEV scene tokens (no VLM).",
             flow_context="bev",
         ),
-        _ablation("table3_chain_dit_vlm", "Table 3: Chain + DiT + VLM (the full model)."),
+        _ablation(
+            "table3_chain_dit_vlm",
+            "Table 3: Chain + DiT conditioned on the VLM hidden states (the release's model).",
+        ),
+        _ablation(
+            "table3_chain_dit_bev_vlm",
+            "Table 3: Chain + DiT conditioned on the BEV scene tokens and the VLM states.",
+            flow_context="bev+vlm",
+        ),
         _ablation("table4_residual", "Table 4a: the DiT denoises residuals (default)."),
         _ablation(
             "table4_trajectory",

@@ -1,21 +1,28 @@
 """The main job, `make train`: the whole method on the built-in synthetic world.
 
-1. generate the synthetic data set if it is missing (data/synth);
-2. stage I (Chain + scorer) and stage II (Chain + Flow with VLM context + scorer) with the
-   `quickstart` config, and a second stage II whose Flow reads the BEV scene tokens instead
-   of the VLM hidden states (Table 3's "Chain + DiT" row), both from the same stage I;
-3. evaluate on the test split with the JAX PDM score and print one table: constant-velocity
-   baseline, Chain only (stage I), Chain + Flow (BEV tokens), ChainFlow-VLA (full).
+1. generate the synthetic data set if it is missing (data/synth): train, test and a twin
+   split (pairs of scenes whose model inputs differ only in one semantic fact, which only the
+   caption and so the VLM states carry);
+2. stage I (Chain + scorer) with the `quickstart` config, then two stage IIs from it: a Flow
+   that cross-attends to the BEV scene tokens alone (Table 3's "Chain + DiT"), and one that
+   cross-attends to the scene tokens and the VLM hidden states together (ChainFlow-VLA);
+3. evaluate on the test split and on the twin split with the JAX PDM score and print two
+   tables: constant-velocity baseline, Chain only (stage I), Chain + Flow (BEV), Chain + Flow
+   (BEV + VLM). The test table adds the extended score's columns (traffic-light and
+   closed-road compliance, `cfjax.metrics.extended`) beside the NAVSIM v1 PDMS; the twin
+   table gives each method's decision accuracy per fact (a plan blind to the fact is right
+   on at most half of the twin scenes: both twins of a pair see the same inputs).
 
-Everything lands in runs/main (eval.json, eval_paired.json, eval.md, pictures/; the two
-sub-runs vlm/ and bev/ with config.json, per-stage metrics and checkpoints, each loadable
-with `cfjax.load_planner`). Running it again resumes: finished stages are loaded, not
-retrained; a changed config is refused (`--overwrite` starts over, `--allow-config-change`
-continues anyway).
-Each method's row of the table also gives its PDMS minus the row above's, paired scene by
+Everything lands in runs/main (eval.json / eval_paired.json / eval.md for the test split,
+eval_twin.* for the twin split, pictures/, timings.json; the two sub-runs bev/ and bev_vlm/
+with config.json, per-stage metrics and checkpoints, each loadable with
+`cfjax.load_planner`; stage I lives in bev/). Running it again resumes: finished stages are
+loaded, not retrained; a changed config is refused (`--overwrite` starts over,
+`--allow-config-change` continues anyway).
+Each method's row of a table also gives its PDMS minus the row above's, paired scene by
 scene, with the standard error of that mean difference, marked when within 2 SE (the two
-rows are not told apart by these test scenes). Multi-host: CFJAX_DISTRIBUTED=1 and the
-variables of `cfjax.experiments.launch`.
+rows are not told apart by these scenes). Multi-host: CFJAX_DISTRIBUTED=1 and the variables
+of `cfjax.experiments.launch`.
 """
 
 from __future__ import annotations
@@ -25,33 +32,21 @@ import dataclasses
 import json
 import sys
 import time
+import warnings
 
 from cfjax.experiments.configs import get_config, with_model
 
 METHODS = (
     "constant velocity",
     "Chain only (stage I)",
-    "Chain + Flow (BEV tokens)",
-    "ChainFlow-VLA (Chain + Flow + VLM)",
+    "Chain + Flow (BEV)",
+    "Chain + Flow (BEV + VLM)",
 )
+TWIN_SPLIT = "twin"
 
 
-def main_job(
-    run_dir: str = "runs/main", overwrite: bool = False, allow_config_change: bool = False,
-    **overrides,
-) -> dict:  # fmt: skip
-    """The whole job in `run_dir` (see the module docstring); `overrides` replace fields of
-    the quickstart config by section, e.g. `train={"stage1_steps": 10}`, `model={"use_flow":
-    False, "flow__num_blocks": 2}` (`configs.with_model`). Returns {method: summary}."""
-    import jax
-    from flax import nnx
-
-    from cfjax.experiments.launch import enable_compilation_cache
-    from cfjax.training import evaluate as ev
-    from cfjax.training import pipeline as P
-
-    enable_compilation_cache()
-    start = time.perf_counter()
+def main_config(run_dir: str = "runs/main", **overrides):
+    """The main job's RunConfig: `quickstart` with `overrides` by section (see `main_job`)."""
     config = get_config("quickstart")
     for section, values in overrides.items():
         part = getattr(config, section)
@@ -61,47 +56,88 @@ def main_job(
             else dataclasses.replace(part, **values)
         )
         config = dataclasses.replace(config, **{section: new})
+    return dataclasses.replace(config, name="main", workdir=run_dir)
+
+
+def main_job(
+    run_dir: str = "runs/main", overwrite: bool = False, allow_config_change: bool = False,
+    **overrides,
+) -> dict:  # fmt: skip
+    """The whole job in `run_dir` (see the module docstring); `overrides` replace fields of
+    the quickstart config by section, e.g. `train={"stage1_steps": 10}`, `model={"use_flow":
+    False, "flow__num_blocks": 2}` (`configs.with_model`). Returns {split: {method: summary}}
+    for "test" and, when the data set has a twin split, "twin"."""
+    import jax
+    from flax import nnx
+
+    from cfjax.experiments.launch import enable_compilation_cache
+    from cfjax.training import evaluate as ev
+    from cfjax.training import pipeline as P
+
+    enable_compilation_cache()
+    start = time.perf_counter()
     config = dataclasses.replace(
-        config, name="main", workdir=run_dir, resume=not overwrite, overwrite=overwrite,
+        main_config(run_dir, **overrides), resume=not overwrite, overwrite=overwrite,
         allow_config_change=allow_config_change,
     )  # fmt: skip
     root, manifest = P.prepare(config, how="python -m experiments.main --overwrite")
     timings = {"data": time.perf_counter() - start}
 
-    t = time.perf_counter()
-    full = dataclasses.replace(config, workdir=str(root / "vlm"))
-    P.write_config(root / "vlm", full, manifest)  # each sub-run loads with cfjax.load_planner
-    stage_one, stage_two_vlm, _ = P.train_stages(full, root / "vlm", manifest, None)
-    timings["stage I + stage II (VLM)"] = time.perf_counter() - t
-    t = time.perf_counter()
-    bev = dataclasses.replace(
-        config, workdir=str(root / "bev"), model=with_model(config.model, flow_context="bev")
-    )
-    P.write_config(root / "bev", bev, manifest)
-    _, stage_two_bev, _ = P.train_stages(bev, root / "bev", manifest, stage_one)
-    timings["stage II (BEV)"] = time.perf_counter() - t
+    runs = {}
+    stage_one = None
+    for tag, context in (("bev", "bev"), ("bev_vlm", "bev+vlm")):
+        t = time.perf_counter()
+        sub = dataclasses.replace(
+            config, workdir=str(root / tag), model=with_model(config.model, flow_context=context)
+        )
+        P.write_config(root / tag, sub, manifest)  # each sub-run loads with cfjax.load_planner
+        first, second, _ = P.train_stages(sub, root / tag, manifest, stage_one)
+        stage_one = stage_one or first
+        runs[tag] = second
+        timings[f"stage II ({context})" if tag != "bev" else "stage I + stage II (bev)"] = (
+            time.perf_counter() - t
+        )
 
     t = time.perf_counter()
-    n = config.eval.num_scenes
-    evaluations = {METHODS[0]: ev.evaluate_constant_velocity(config, n)}
     lead = jax.process_index() == 0
-    for name, result in zip(METHODS[1:], (stage_one, stage_two_bev, stage_two_vlm)):
-        state = nnx.merge_state(result.params, result.frozen)
-        evaluations[name] = ev.evaluate_model(
-            config, result.graphdef, state, n, keep_examples=config.eval.num_pictures, desc=name
+    splits = {"test": config.eval.num_scenes}
+    have_twins = P.split_scenes(manifest, TWIN_SPLIT)
+    if have_twins >= config.eval.batch_size:
+        splits[TWIN_SPLIT] = have_twins
+    else:
+        warnings.warn(
+            f"{config.data.path} has {have_twins} twin scenes (fewer than one eval batch of "
+            f"{config.eval.batch_size}): no twin-split evaluation; regenerate the data set "
+            "(--overwrite) for one",
+            stacklevel=2,
         )
-        tag = name.split(" (")[0].replace(" ", "_").replace("+", "plus").lower()
-        if lead:
-            ev.draw_examples(evaluations[name].examples, root / "pictures", tag)
-    results = {name: e.summary for name, e in evaluations.items()}
+    evaluations = {split: {} for split in splits}
+    for split, n in splits.items():
+        evaluations[split][METHODS[0]] = ev.evaluate_constant_velocity(config, n, split)
+        models = (stage_one, runs["bev"], runs["bev_vlm"])
+        for name, result in zip(METHODS[1:], models):
+            state = nnx.merge_state(result.params, result.frozen)
+            keep = config.eval.num_pictures if split == "test" else 0
+            evaluations[split][name] = ev.evaluate_model(
+                config, result.graphdef, state, n, keep_examples=keep, desc=f"{name} ({split})",
+                split=split,
+            )  # fmt: skip
+            tag = name.split(" (")[0].replace(" ", "_").replace("+", "plus").lower()
+            if lead and keep:
+                ev.draw_examples(evaluations[split][name].examples, root / "pictures", tag)
+    results = {s: {m: e.summary for m, e in by.items()} for s, by in evaluations.items()}
     timings["evaluation"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - start
     if not lead:
         return results
-    table = ev.write_report(root, results, ev.paired_differences(evaluations))
+    for split, by in evaluations.items():
+        name = "eval" if split == "test" else f"eval_{split}"
+        table = ev.write_report(root, results[split], ev.paired_differences(by), name=name)
+        count = next(iter(by.values())).summary["num_scenes"]
+        what = "test scenes" if split == "test" else "twin-split scenes"
+        print(f"\nChainFlow-VLA on the synthetic world ({count} {what}), mean over scenes in %:")
+        print(table)
     (root / "timings.json").write_text(json.dumps(timings, indent=2))
-    print(f"\nChainFlow-VLA on the synthetic world ({n} test scenes), mean over scenes in %:")
-    print(table)
     print("\nwall-clock seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))
     print(f"report: {root / 'eval.md'}, pictures: {root / 'pictures'}")
     return results
@@ -110,8 +146,8 @@ def main_job(
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m experiments.main",
-        description="The main job (make train): data, stage I, two stage IIs, evaluation in "
-        "runs/main; running it again resumes.",
+        description="The main job (make train): data, stage I, two stage IIs (BEV, BEV + "
+        "VLM), evaluation on the test and twin splits in runs/main; running it again resumes.",
     )
     parser.add_argument("--run-dir", default="runs/main", help="run folder (default runs/main)")
     parser.add_argument("--overwrite", action="store_true", help="delete the run folder first")

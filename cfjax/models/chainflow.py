@@ -40,6 +40,7 @@ from cfjax.models.layers import count_params as count_params  # cf.count_params,
 from cfjax.models.scorer import Scorer, ScorerConfig, ScorerOutput
 from cfjax.validation import check_arrays, check_finite, is_concrete
 
+FLOW_CONTEXTS = ("vlm", "bev", "bev+vlm")
 EVAL_NOISE_SEED = 27  # the release seeds eval noise per scene with this base
 
 
@@ -48,7 +49,10 @@ class ChainFlowConfig:
     """The model: its four parts and how they are glued.
 
     use_flow: build the Flow (stage II) or not (stage I / "Chain only").
-    flow_context: "vlm" (the paper) or "bev" (Flow cross-attends to the scene tokens).
+    flow_context: what the Flow cross-attends to: "vlm" (the release: the VLM hidden
+        states), "bev" (the BEV scene tokens alone, Table 3's "Chain + DiT") or "bev+vlm"
+        (both, the scene tokens before the VLM tokens). It sets `flow.scene_tokens` (True iff
+        "bev+vlm"), as `dtype` sets the parts' dtypes.
     ddim_steps: default N of DDIM at planning time (1 .. 16; `plan` takes it as an argument).
     encoder_pretrained: the encoder's ViT holds pretrained weights, so stage I trains only its
         LoRA adapters (the paper); False trains the whole encoder in stage I, which is what a
@@ -63,7 +67,7 @@ class ChainFlowConfig:
     flow: FlowConfig = FlowConfig()
     scorer: ScorerConfig = ScorerConfig()
     use_flow: bool = True
-    flow_context: Literal["vlm", "bev"] = "vlm"
+    flow_context: Literal["vlm", "bev", "bev+vlm"] = "vlm"
     ddim_steps: int = 4
     encoder_pretrained: bool = True
     dtype: str = "float32"
@@ -76,6 +80,16 @@ class ChainFlowConfig:
             part = getattr(self, name)
             if part.dtype != self.dtype:
                 object.__setattr__(self, name, dataclasses.replace(part, dtype=self.dtype))
+        if self.flow_context not in FLOW_CONTEXTS:
+            raise ValueError(
+                f"ChainFlowConfig.flow_context: got {self.flow_context!r}, wanted one of "
+                f"{', '.join(map(repr, FLOW_CONTEXTS))}"
+            )
+        scene_tokens = self.flow_context == "bev+vlm"
+        if self.flow.scene_tokens != scene_tokens:
+            object.__setattr__(
+                self, "flow", dataclasses.replace(self.flow, scene_tokens=scene_tokens)
+            )
         d = self.encoder.d_model
         for name, part in (("chain", self.chain), ("flow", self.flow), ("scorer", self.scorer)):
             if part.d_model != d:
@@ -100,7 +114,7 @@ class ChainFlowConfig:
         bev_channels: int,
         bev_size: int = 64,
         vlm_dim: int = 64,
-        flow_context: Literal["vlm", "bev"] = "vlm",
+        flow_context: Literal["vlm", "bev", "bev+vlm"] = "vlm",
         **overrides,
     ) -> ChainFlowConfig:
         """A model that trains on a 2-core CPU on the synthetic world's BEV rasters."""
@@ -203,12 +217,15 @@ class ChainFlow(nnx.Module):
         vlm_hidden: Float[Array, "B L H_vlm"] | None,
         vlm_mask: Bool[Array, "B L"] | None = None,
     ) -> FlowContext:
-        """`context` from arrays: the scene tokens ("bev") or the VLM hidden states ("vlm")."""
-        if self.config.flow_context == "bev":
+        """`context` from arrays: the scene tokens ("bev"), the VLM hidden states ("vlm"), or
+        both ("bev+vlm")."""
+        kind = self.config.flow_context
+        if kind == "bev":
             return self.flow.encode_context(scene)
         if vlm_hidden is None:
-            raise ValueError("ChainFlow: flow_context='vlm' needs vlm_hidden (B, L, H_vlm)")
-        return self.flow.encode_context(vlm_hidden.astype(jnp.float32), vlm_mask)
+            raise ValueError(f"ChainFlow: flow_context={kind!r} needs vlm_hidden (B, L, H_vlm)")
+        both = scene if kind == "bev+vlm" else None
+        return self.flow.encode_context(vlm_hidden.astype(jnp.float32), vlm_mask, scene=both)
 
     def score(self, candidates, scene, ego_token, vlm_hidden=None, vlm_mask=None) -> ScorerOutput:
         """Scorer on the candidates; the VLM states are read only with serial_vlm_context."""
@@ -286,7 +303,7 @@ def check_plan_batch(config: ChainFlowConfig, batch: dict, use_flow: bool = True
         raise TypeError(f"plan: batch must be a dict of arrays, got {type(batch).__name__}")
     keys = ["ego_status"] + (["scene_id"] if use_flow else [])
     keys += ["images" if "images" in batch else "bev"]
-    needs_vlm = use_flow and config.flow_context == "vlm"
+    needs_vlm = use_flow and config.flow_context != "bev"
     needs_vlm |= config.scorer.serial_vlm_context
     if needs_vlm:
         keys += ["vlm_hidden"]

@@ -6,6 +6,7 @@ k a noisy residual z_k (P, 3):
 
     c      = TimeMLP(sinus(t)) + EgoMLP(e[3:11])                       condition (D,)
     V      = Linear(H_vlm -> D)(H);   vbar = masked mean of V over L   VLM tokens (L, D), (D,)
+    (with `scene_tokens`, V = [Linear(D -> D)(scene tokens) ; V]: the BEV + VLM context)
     x      = Linear(2D -> D)([ActionEnc(z_k, sinus(t)) + PosEmb ; vbar])  waypoint tokens (P, D)
     block  x <- x + g1 SelfAttn(mod(x; s1, k1))
              x <- x + g2 CrossAttn(mod(x; s2, k2), V)
@@ -73,6 +74,9 @@ class FlowConfig:
       num_blocks: DiT blocks.
       num_poses: P, waypoints per trajectory.
       vlm_dim: H_vlm, width of the VLM hidden states.
+      scene_tokens: the context also holds the BEV scene tokens (B, N, D), projected by their
+        own Linear(D -> D) and put before the VLM tokens (always valid): the "BEV + VLM"
+        Flow. False (the release): the context is the VLM tokens alone.
       use_proposal_tokens: condition on the AR proposals as extra tokens (paper) or not
         (release default).
       honour_vlm_mask: apply the VLM padding mask in pooling and cross-attention; False
@@ -98,6 +102,7 @@ class FlowConfig:
     num_blocks: int = 12
     num_poses: int = 8
     vlm_dim: int = 1536
+    scene_tokens: bool = False
     use_proposal_tokens: bool = False
     honour_vlm_mask: bool = True
     space: Literal["residual", "trajectory"] = "residual"
@@ -429,6 +434,7 @@ class Flow(nnx.Module):
         self.ego_norm = _affine_norm(cfg.d_ffn, rngs, dtype)
         self.ego_fc2 = dense(cfg.d_ffn, d)
         self.vlm_proj = dense(cfg.vlm_dim, d)
+        self.scene_proj = dense(d, d) if cfg.scene_tokens else None
         self.action_proj = dense(3, d)
         self.action_fc1 = dense(2 * d, d)
         self.action_fc2 = dense(d, d)
@@ -462,16 +468,22 @@ class Flow(nnx.Module):
         self,
         vlm_hidden: Float[Array, "B L H_vlm"],
         vlm_mask: Bool[Array, "B L"] | None = None,
+        scene: Float[Array, "B N D"] | None = None,
     ) -> FlowContext:
-        """Project the VLM hidden states once: pooled token and per-block keys / values.
+        """Project the context once: pooled token and per-block keys / values.
 
-        `vlm_mask` (True = valid) is ignored when `honour_vlm_mask` is False (release).
+        The context tokens are V = Linear(H_vlm -> D)(H) (L, D) and, with `scene_tokens`,
+        S = Linear(D -> D)(scene) (N, D) before them: [S ; V] (N + L, D), the scene tokens
+        always valid. `vlm_mask` (True = valid) is ignored when `honour_vlm_mask` is False
+        (release). No gradient flows into `vlm_hidden` or `scene` (the Flow does not train
+        what produced them).
         """
-        _check_last(vlm_hidden, self.config.vlm_dim, "vlm_hidden")
+        cfg = self.config
+        _check_last(vlm_hidden, cfg.vlm_dim, "vlm_hidden")
         if vlm_hidden.ndim != 3:
             raise ValueError(f"vlm_hidden: got shape {vlm_hidden.shape}, wanted (B, L, H_vlm)")
         b, length = vlm_hidden.shape[:2]
-        if vlm_mask is None or not self.config.honour_vlm_mask:
+        if vlm_mask is None or not cfg.honour_vlm_mask:
             mask = jnp.ones((b, length), bool)
         else:
             if vlm_mask.shape != (b, length):
@@ -481,6 +493,17 @@ class Flow(nnx.Module):
             # projection, since 0 * NaN in the masked mean or attention would leak.
             vlm_hidden = jnp.where(mask[..., None], vlm_hidden, jnp.zeros((), vlm_hidden.dtype))
         tokens = self.vlm_proj(jax.lax.stop_gradient(vlm_hidden))
+        if cfg.scene_tokens:
+            if scene is None or scene.ndim != 3 or scene.shape[::2] != (b, cfg.d_model):
+                got = None if scene is None else scene.shape
+                raise ValueError(
+                    f"scene: got {got}, wanted (B={b}, N, {cfg.d_model}) (FlowConfig.scene_tokens)"
+                )
+            scene_tokens = self.scene_proj(jax.lax.stop_gradient(scene))
+            tokens = jnp.concatenate([scene_tokens.astype(tokens.dtype), tokens], axis=1)
+            mask = jnp.concatenate([jnp.ones(scene.shape[:2], bool), mask], axis=1)
+        elif scene is not None:
+            raise ValueError("scene: given, but FlowConfig.scene_tokens is False")
         # the masked mean sums L tokens: accumulate in at least float32
         tokens32 = at_least_f32(tokens)
         weight = mask.astype(tokens32.dtype)[..., None]

@@ -82,6 +82,9 @@ class DataConfig:
     """Train scenes to generate (only used when the set is generated)."""
     test_scenes: int = 200
     """Test scenes to generate (only used when the set is generated)."""
+    twin_pairs: int = 0
+    """Twin pairs to generate into twin/ (2 scenes each, identical model inputs but for
+    one semantic fact; only used when the set is generated)."""
     seed: int = 0
     """Seed of a generated set."""
     bev_size: int = 64
@@ -101,7 +104,8 @@ class DataConfig:
                 f"--data.synthetic: got {self.synthetic!r}, wanted True, False or None"
             )
         _check_ints(self, "data", {"train_scenes": 1, "test_scenes": 1, "seed": 0,
-                                   "bev_size": 8, "vlm_dim": 1, "num_threads": 0})  # fmt: skip
+                                   "bev_size": 8, "vlm_dim": 1, "num_threads": 0,
+                                   "twin_pairs": 0})  # fmt: skip
         _check_bools(self, "data", ("skip_bad_scenes",))
 
     @property
@@ -261,7 +265,8 @@ def for_dataset(model: ChainFlowConfig, manifest: dict) -> ChainFlowConfig:
 # unless explicitly allowed.
 RESUMABLE_CHANGES = frozenset({
     "name", "description", "workdir", "resume", "overwrite", "allow_config_change",
-    "data.synthetic", "data.train_scenes", "data.test_scenes", "data.seed", "data.num_threads",
+    "data.synthetic", "data.train_scenes", "data.test_scenes", "data.twin_pairs", "data.seed",
+    "data.num_threads",
     "model.flow.remat", "model.ddim_steps",
     "train.log_every", "train.checkpoint_every", "train.eval_every", "train.keep_checkpoints",
     "train.fsdp",

@@ -32,6 +32,10 @@ if TYPE_CHECKING:
     from cfjax.training.config import RunConfig
 
 SUBSCORES = ("pdms", "nc", "dac", "ttc", "ep", "comfort", "ddc")
+# The optional extended score's columns (`cfjax.metrics.extended`), beside the v1 PDMS, on
+# data sets that carry the semantic facts (the synthetic world).
+EXTENDED = ("tlc", "crc", "extended")
+_EXTENDED_KEYS = ("traffic_light", "stop_distance", "closed_exit", "centerline", "centerline_mask")
 _LABELS = {
     "pdms": "PDMS",
     "nc": "NC",
@@ -40,6 +44,9 @@ _LABELS = {
     "ep": "EP",
     "comfort": "C",
     "ddc": "DDC",
+    "tlc": "TLC",
+    "crc": "CRC",
+    "extended": "ext. PDMS",
 }
 WITHIN = 2.0  # a paired difference within this many standard errors is marked in tables
 
@@ -58,17 +65,49 @@ def _score_one(scenes: PDMScene, trajectories: Float[Array, "B 8 3"]) -> dict[st
     return {name: getattr(result, name)[:, 0] for name in SUBSCORES}
 
 
+@jax.jit
+def _extended_one(pdms: Float[Array, " B"], trajectories: Float[Array, "B 8 3"], facts: dict):
+    from cfjax.metrics.extended import extended_scores
+
+    out = extended_scores(pdms[:, None], trajectories[:, None], facts)
+    return {k: out[k][:, 0] for k in EXTENDED}
+
+
 def score_trajectories(
-    scenes: PDMScene, trajectories: Float[Array, "B 8 3"]
+    scenes: PDMScene, trajectories: Float[Array, "B 8 3"], batch: Mapping | None = None
 ) -> dict[str, np.ndarray]:
-    """Every sub-score (B,) of one chosen trajectory per scene."""
-    return {k: np.asarray(v) for k, v in _score_one(scenes, trajectories).items()}
+    """Every sub-score (B,) of one chosen trajectory per scene; with a `batch` that carries
+    the semantic facts (traffic_light, stop_distance, closed_exit, centerline,
+    centerline_mask), also the extended score's TLC, CRC and extended PDMS (B,)."""
+    out = _score_one(scenes, trajectories)
+    if batch is not None and all(k in batch for k in _EXTENDED_KEYS):
+        facts = {k: jnp.asarray(batch[k]) for k in _EXTENDED_KEYS}
+        out = {**out, **_extended_one(out["pdms"], trajectories, facts)}
+    return {k: np.asarray(v) for k, v in out.items()}
 
 
 def summarize(per_scene: Mapping[str, np.ndarray]) -> dict[str, float]:
-    """Mean over scenes of each sub-score, plus the number of scenes."""
+    """Mean over scenes of each sub-score (and of the extended columns and the twin
+    split's decisions where present), plus the number of scenes."""
     out = {k: float(np.mean(per_scene[k])) for k in SUBSCORES}
+    out.update({k: float(np.mean(per_scene[k])) for k in EXTENDED if k in per_scene})
+    if "decision" in per_scene:
+        out.update(decision_summary(per_scene["decision"], per_scene["twin_fact"]))
     out["num_scenes"] = int(len(per_scene["pdms"]))
+    return out
+
+
+def decision_summary(correct: np.ndarray, twin_fact: np.ndarray) -> dict[str, float]:
+    """Twin split: "decision" (share of twin scenes whose plan makes the right decision) and
+    "decision_<fact>" per fact family present (`cfjax.world.semantics`)."""
+    from cfjax.world.scenes import FACTS
+
+    correct, twin_fact = np.asarray(correct, bool), np.asarray(twin_fact)
+    out = {"decision": float(correct.mean()) if correct.size else math.nan}
+    for i, name in enumerate(FACTS):
+        m = twin_fact == i
+        if m.any():
+            out[f"decision_{name}"] = float(correct[m].mean())
     return out
 
 
@@ -96,12 +135,12 @@ def eval_scene_count(num_scenes: int, batch_size: int, available: int) -> int:
     return min(-(-num_scenes // batch_size), available // batch_size) * batch_size
 
 
-def test_batches(config: RunConfig, num_scenes: int) -> Iterator[dict]:
-    """Unshuffled test batches covering the first `num_scenes` scenes (last batch dropped if
-    partial, so every batch has the static shape)."""
+def test_batches(config: RunConfig, num_scenes: int, split: str = "test") -> Iterator[dict]:
+    """Unshuffled batches of a split (default test/) covering its first `num_scenes` scenes
+    (last batch dropped if partial, so every batch has the static shape)."""
     from cfjax.data.loader import make_iterator
 
-    path = pathlib.Path(config.data.path) / "test"
+    path = pathlib.Path(config.data.path) / split
     it = make_iterator(
         str(path), config.eval.batch_size, shuffle=False, num_epochs=1, drop_remainder=True,
         on_bad_scene=config.data.on_bad_scene,
@@ -126,8 +165,37 @@ def _device_batch(batch: dict) -> dict:
 
 
 def _collect(scores: list[dict[str, np.ndarray]], ids: list[np.ndarray], examples) -> Evaluation:
-    per_scene = {k: np.concatenate([s[k] for s in scores]) for k in SUBSCORES}
+    if not scores:
+        raise ValueError("evaluation: no whole batch of scenes to score")
+    per_scene = {k: np.concatenate([s[k] for s in scores]) for k in scores[0]}
     return Evaluation(summarize(per_scene), per_scene, np.concatenate(ids), examples)
+
+
+def _is_twin_split(batch: Mapping) -> bool:
+    return "twin_fact" in batch and bool(np.all(np.asarray(batch["twin_fact"]) >= 0))
+
+
+def _planning_batch(batch: Mapping) -> dict:
+    """The device batch `plan` reads. On the twin split both twins of a pair plan from the
+    same DDIM start noise (seeded by the pair id, not the scene id): their model inputs then
+    differ only in what carries the fact, so a plan blind to it is the same for both."""
+    dev = _device_batch(batch)
+    if _is_twin_split(batch):
+        dev["scene_id"] = jnp.asarray(np.asarray(batch["twin_id"]), dev["scene_id"].dtype)
+    return dev
+
+
+def _scene_scores(dev: Mapping, batch: Mapping, trajectory) -> dict[str, np.ndarray]:
+    """Sub-scores (and extended columns, and on the twin split the decisions) per scene."""
+    from cfjax.data.loader import to_pdm_scene
+
+    s = score_trajectories(to_pdm_scene(dev), trajectory, dev)
+    if _is_twin_split(batch):
+        from cfjax.world.semantics import decision_correct
+
+        s["decision"] = decision_correct(np.asarray(trajectory), batch)
+        s["twin_fact"] = np.asarray(batch["twin_fact"])
+    return s
 
 
 def evaluate_model(
@@ -138,19 +206,20 @@ def evaluate_model(
     num_steps: int | None = None,
     keep_examples: int = 0,
     desc: str = "eval",
+    split: str = "test",
 ) -> Evaluation:
     """PDMS and sub-scores of `plan` (with `num_steps` DDIM steps, default
-    `config.model.ddim_steps`) over the first `num_scenes` test scenes, plus up to
-    `keep_examples` planned scenes to draw."""
-    from cfjax.data.loader import to_pdm_scene
-
+    `config.model.ddim_steps`) over the first `num_scenes` scenes of `split`, plus up to
+    `keep_examples` planned scenes to draw. On a data set with the semantic facts the
+    extended columns are scored too; on the twin split, each plan's decision
+    (`cfjax.world.semantics.decision_correct`)."""
     num_steps = num_steps or config.model.ddim_steps
     scores, ids, examples = [], [], []
-    batches = list(test_batches(config, num_scenes))
+    batches = list(test_batches(config, num_scenes, split))
     for batch in tqdm(batches, desc=desc, leave=False, disable=jax.process_index() != 0):
-        dev = _device_batch(batch)
+        dev = _planning_batch(batch)
         out = _plan_jit(graphdef, state, dev, num_steps)
-        s = score_trajectories(to_pdm_scene(dev), out.trajectory)
+        s = _scene_scores(dev, batch, out.trajectory)
         scores.append(s)
         ids.append(np.asarray(batch["scene_id"]))
         for i in range(min(len(batch["scene_id"]), keep_examples - len(examples))):
@@ -164,14 +233,14 @@ def evaluate_model(
     return _collect(scores, ids, examples)
 
 
-def evaluate_constant_velocity(config: RunConfig, num_scenes: int) -> Evaluation:
-    """The constant-velocity baseline on the same test scenes as `evaluate_model`."""
-    from cfjax.data.loader import to_pdm_scene
-
+def evaluate_constant_velocity(
+    config: RunConfig, num_scenes: int, split: str = "test"
+) -> Evaluation:
+    """The constant-velocity baseline on the same scenes as `evaluate_model`."""
     scores, ids = [], []
-    for batch in test_batches(config, num_scenes):
+    for batch in test_batches(config, num_scenes, split):
         dev = _device_batch(batch)
-        scores.append(score_trajectories(to_pdm_scene(dev), constant_velocity(dev["ego_status"])))
+        scores.append(_scene_scores(dev, batch, constant_velocity(dev["ego_status"])))
         ids.append(np.asarray(batch["scene_id"]))
     return _collect(scores, ids, [])
 
@@ -263,15 +332,38 @@ def paired_differences(evaluations: Mapping[str, Evaluation]) -> dict[str, Paire
 # --- Reports -------------------------------------------------------------------------------
 
 
+def _columns(results: Mapping[str, Mapping[str, float]]) -> list[str]:
+    """The sub-scores, then the extended columns and the twin split's decision accuracies
+    that every row has."""
+    rows = list(results.values())
+    extra = [k for k in EXTENDED if rows and all(k in r for r in rows)]
+    decisions = sorted({k for r in rows for k in r if k.startswith("decision")})
+    decisions = [k for k in decisions if all(k in r for r in rows)]
+    if "decision" in decisions:  # the overall accuracy first, then per fact
+        decisions = ["decision"] + [k for k in decisions if k != "decision"]
+    return [*SUBSCORES, *extra, *decisions]
+
+
+def _label(key: str) -> str:
+    if key == "decision":
+        return "decision acc."
+    if key.startswith("decision_"):
+        return f"acc. {key.removeprefix('decision_').replace('_', ' ')}"
+    return _LABELS[key]
+
+
 def markdown_table(
     results: Mapping[str, Mapping[str, float]],
     paired: Mapping[str, PairedDifference] | None = None,
 ) -> str:
-    """Methods as rows, PDMS and sub-scores (in %) as columns. With `paired`, a last column
-    gives each row's PDMS minus the row above's, paired per scene, +- its standard error (in
-    PDMS points), marked "(within 2 SE)" when |difference| <= 2 SE."""
-    head = "| method | " + " | ".join(_LABELS[k] for k in SUBSCORES) + " | scenes |"
-    rule = "|---|" + "---:|" * (len(SUBSCORES) + 1)
+    """Methods as rows, PDMS and sub-scores (in %) as columns, then the extended columns
+    (TLC, CRC, extended PDMS) and the twin split's decision accuracies where every row has
+    them. With `paired`, a last column gives each row's PDMS minus the row above's, paired
+    per scene, +- its standard error (in PDMS points), marked "(within 2 SE)" when
+    |difference| <= 2 SE."""
+    columns = _columns(results)
+    head = "| method | " + " | ".join(_label(k) for k in columns) + " | scenes |"
+    rule = "|---|" + "---:|" * (len(columns) + 1)
     if paired is not None:
         head += " ΔPDMS vs row above ± SE |"
         rule += "---:|"
@@ -279,7 +371,7 @@ def markdown_table(
     for name, r in results.items():
         row = (
             f"| {name} | "
-            + " | ".join(f"{100 * r[k]:.2f}" for k in SUBSCORES)
+            + " | ".join(f"{100 * r[k]:.2f}" for k in columns)
             + f" | {r.get('num_scenes', '')} |"
         )
         if paired is not None:
@@ -297,16 +389,18 @@ def write_report(
     folder: str | pathlib.Path,
     results: Mapping[str, Mapping[str, float]],
     paired: Mapping[str, PairedDifference] | None = None,
+    name: str = "eval",
 ) -> str:
-    """Write eval.json (the summaries), eval_paired.json (with `paired`: each row's paired
-    PDMS difference to the row above, its SE and whether it is within 2 SE) and eval.md (the
-    Markdown table); returns the table."""
+    """Write <name>.json (the summaries), <name>_paired.json (with `paired`: each row's
+    paired PDMS difference to the row above, its SE and whether it is within 2 SE) and
+    <name>.md (the Markdown table); returns the table. `name` "eval" is the test split's
+    report, "eval_twin" the twin split's."""
     folder = pathlib.Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "eval.json").write_text(json.dumps(results, indent=2))
+    (folder / f"{name}.json").write_text(json.dumps(results, indent=2))
     if paired is not None:
         rows = {k: {**dataclasses.asdict(p), "within_2se": p.within} for k, p in paired.items()}
-        (folder / "eval_paired.json").write_text(json.dumps(rows, indent=2))
+        (folder / f"{name}_paired.json").write_text(json.dumps(rows, indent=2))
     table = markdown_table(results, paired)
-    (folder / "eval.md").write_text(table + "\n")
+    (folder / f"{name}.md").write_text(table + "\n")
     return table

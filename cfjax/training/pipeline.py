@@ -47,14 +47,15 @@ def _generate(cfg: DataConfig, path: pathlib.Path, in_process: bool) -> None:
 
     # Worker processes are forked: not from a process whose JAX runtime already runs threads
     # (multi-process runs), and not for a set of one shard per split (nothing to share out).
-    small = max(cfg.train_scenes, cfg.test_scenes) <= GenerateArgs.shard_size
-
+    small = max(cfg.train_scenes, cfg.test_scenes, 2 * cfg.twin_pairs) <= GenerateArgs.shard_size
+    twins = f" + {cfg.twin_pairs} twin pairs" if cfg.twin_pairs else ""
     print(f"generating the synthetic world into {path} "
-          f"({cfg.train_scenes} train + {cfg.test_scenes} test scenes)")  # fmt: skip
+          f"({cfg.train_scenes} train + {cfg.test_scenes} test scenes{twins})")  # fmt: skip
     # overwrite=False: the generator itself refuses to replace anything that is there.
     generate_dataset(
         GenerateArgs(
-            out=str(path), train=cfg.train_scenes, test=cfg.test_scenes, seed=cfg.seed,
+            out=str(path), train=cfg.train_scenes, test=cfg.test_scenes, twin=cfg.twin_pairs,
+            seed=cfg.seed,
             vlm_dim=cfg.vlm_dim, bev_size=cfg.bev_size, overwrite=False,
             workers=1 if in_process or small else GenerateArgs.workers,
         )
@@ -103,18 +104,21 @@ def ensure_dataset(cfg: DataConfig) -> dict:
         raise DataSetError(f"{manifest_path} is not readable JSON ({err})") from err
     if not isinstance(manifest, dict) or not isinstance(manifest.get("splits"), dict):
         raise DataSetError(f"{manifest_path} has no 'splits' object (docs/schema.md)")
-    have = {k: _split_scenes(manifest, k) for k in manifest["splits"]}
-    if cfg.may_generate and have.get("train", 0) < cfg.train_scenes:
-        warnings.warn(
-            f"{path} holds {have.get('train', 0)} train scenes, the config asks for "
-            f"{cfg.train_scenes}; using what is there (regenerate it with "
-            "python -m cfjax.world.generate --overwrite for more)",
-            stacklevel=2,
-        )
+    have = {k: split_scenes(manifest, k) for k in manifest["splits"]}
+    wanted = {"train": cfg.train_scenes, "test": cfg.test_scenes, "twin": 2 * cfg.twin_pairs}
+    for split, want in wanted.items():
+        if cfg.may_generate and have.get(split, 0) < want:
+            warnings.warn(
+                f"{path} holds {have.get(split, 0)} {split} scenes, the config asks for "
+                f"{want}; using what is there (regenerate it with "
+                "python -m cfjax.world.generate --overwrite for more)",
+                stacklevel=2,
+            )
     return manifest
 
 
-def _split_scenes(manifest: dict, split: str) -> int:
+def split_scenes(manifest: dict, split: str) -> int:
+    """Scenes of `split` in a data set's manifest (0 if it has no such split)."""
     entry = manifest.get("splits", {}).get(split)
     scenes = entry.get("scenes") if isinstance(entry, dict) else None
     return scenes if isinstance(scenes, int) and not isinstance(scenes, bool) else 0
@@ -136,7 +140,7 @@ def check_dataset(config: RunConfig, manifest: dict) -> None:
         )
     scenes = {}
     for split in ("train", "test"):
-        scenes[split] = _split_scenes(manifest, split)
+        scenes[split] = split_scenes(manifest, split)
         if scenes[split] < 1 or not (path / split).is_dir():
             raise DataSetError(
                 f"{path} has no {split}/ split (manifest splits: "
@@ -202,7 +206,7 @@ def stage_identity(config: RunConfig, manifest: dict, stage: int) -> dict:
     dataset = {
         "seed": manifest.get("seed"),
         "schema_version": manifest.get("schema_version"),
-        "splits": {k: _split_scenes(manifest, k) for k in sorted(manifest.get("splits", {}))},
+        "splits": {k: split_scenes(manifest, k) for k in sorted(manifest.get("splits", {}))},
         "bev_size": world.get("bev", {}).get("size"),
         "bev_channels": manifest.get("bev_channels"),
         "vlm_dim": world.get("vlm_dim"),

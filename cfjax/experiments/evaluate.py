@@ -1,0 +1,145 @@
+"""Evaluate a trained run folder: `cfjax-evaluate RUN_DIR [--split test] [--num-scenes N]
+[--ddim-steps N] [--step S] [--data-path PATH]` (from a checkout also
+`python -m cfjax.experiments.evaluate ...`).
+
+Loads the run's planner (`cfjax.load_planner`: stage II if trained, else stage I; the best
+checkpoint by validation PDMS unless --step), plans every scene of the split with the JAX
+PDM score and writes <RUN_DIR>/evaluate/<split>[_ddimN][_stepS].{json,md}: PDMS and its
+sub-scores, the extended columns where the data set has the semantic facts, and on the
+twin split the decision accuracy per fact. Nothing is trained and the run folder's own
+eval.* are left alone. Exit code 2 for a bad run folder, data set or option (one line).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import sys
+
+PROG = "cfjax-evaluate"
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateArgs:
+    """What to evaluate and on which scenes."""
+
+    run_dir: str
+    """Run folder written by cfjax-train or the main job (config.json, stage1/, stage2/)."""
+    split: str = "test"
+    """Split of the data set to plan on (a folder of it: test, twin, ...)."""
+    num_scenes: int = 0
+    """Scenes to evaluate, in whole batches; 0: the whole split."""
+    ddim_steps: int = 0
+    """DDIM steps when planning; 0: the run's own (--model.ddim-steps)."""
+    step: int = -1
+    """Checkpoint step to load; -1: the best by validation PDMS, else the newest."""
+    data_path: str = ""
+    """Data set folder; empty: the run's own (--data.path in its config.json)."""
+    batch_size: int = 0
+    """Scenes per batch; 0: the run's --eval.batch-size (at most the split's size)."""
+
+
+def evaluate_run(args: EvaluateArgs) -> dict:
+    """Evaluate (module docstring); returns the summary and writes the report."""
+    import json
+
+    from cfjax.training import evaluate as ev
+    from cfjax.training import pipeline as P
+    from cfjax.training.config import DataSetError
+
+    for name, low in (("num_scenes", 0), ("ddim_steps", 0), ("step", -1), ("batch_size", 0)):
+        value = getattr(args, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            flag = "--" + name.replace("_", "-")
+            raise ValueError(f"{flag}: got {value!r}, wanted an integer >= {low}")
+    step = None if args.step < 0 else args.step
+    graphdef, state, config = P.load_planner(args.run_dir, step)
+    data = dataclasses.replace(config.data, path=args.data_path or config.data.path)
+    manifest_path = pathlib.Path(data.path) / "manifest.json"
+    if not manifest_path.is_file():
+        raise DataSetError(
+            f"no data set at {data.path} ({manifest_path} is missing); pass --data-path"
+        )
+    manifest = json.loads(manifest_path.read_text())
+    have = P.split_scenes(manifest, args.split)
+    if have < 1 or not (pathlib.Path(data.path) / args.split).is_dir():
+        raise DataSetError(
+            f"{data.path} has no {args.split}/ split (manifest splits: "
+            f"{sorted(manifest.get('splits', {}))})"
+        )
+    _check_fits(config, manifest, manifest_path)
+    for_data = dataclasses.replace(config, data=data)
+    batch = min(args.batch_size or config.eval.batch_size, have)
+    n = args.num_scenes or have
+    steps = args.ddim_steps or config.model.ddim_steps
+    model = dataclasses.replace(config.model, ddim_steps=steps)
+    run = dataclasses.replace(
+        for_data, model=model, eval=dataclasses.replace(config.eval, batch_size=batch)
+    )
+    result = ev.evaluate_model(run, graphdef, state, n, desc=args.split, split=args.split)
+    name = args.split + (f"_ddim{steps}" if args.ddim_steps else "")
+    name += f"_step{step}" if step is not None else ""
+    folder = pathlib.Path(args.run_dir) / "evaluate"
+    table = ev.write_report(folder, {config.name: result.summary}, name=name)
+    print(table)
+    print(f"report: {folder / name}.md")
+    return result.summary
+
+
+def _check_fits(config, manifest: dict, path: pathlib.Path) -> None:
+    """The data set's schema, BEV raster and VLM width are those the planner was built for."""
+    from cfjax.data.schema import SCHEMA_VERSION
+    from cfjax.training.config import DataSetError, for_dataset
+
+    if manifest.get("schema_version") != SCHEMA_VERSION:
+        raise DataSetError(
+            f"{path}: schema_version {manifest.get('schema_version')!r}, this cfjax reads "
+            f"{SCHEMA_VERSION}; regenerate or convert the data set (docs/schema.md)"
+        )
+    try:
+        built = for_dataset(config.model, manifest)
+    except (KeyError, TypeError) as err:
+        raise DataSetError(
+            f"{path}: no world.bev.size / world.vlm_dim / bev_channels ({err})"
+        ) from None
+    for field in ("encoder", "scorer", "flow"):
+        if getattr(built, field) != getattr(config.model, field):
+            raise DataSetError(
+                f"{path} does not fit the planner: its BEV raster / channels / VLM width give "
+                f"model.{field} {getattr(built, field)}, the run was trained with "
+                f"{getattr(config.model, field)}; evaluate on a data set like the training one"
+            )
+
+
+class _UsageError(Exception):
+    """A bad run folder or option (one line, exit code 2)."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    import tyro
+
+    from cfjax.experiments.launch import enable_compilation_cache, exit_code
+
+    argv = sys.argv[1:] if argv is None else argv
+    args = tyro.cli(EvaluateArgs, args=argv, prog=PROG, description=__doc__.split("\n\n")[0])
+    enable_compilation_cache()
+
+    def run(args):
+        try:
+            return evaluate_run(args)
+        except (FileNotFoundError, ValueError) as err:  # the run folder's or the options'
+            from cfjax.training.config import DataSetError
+
+            if isinstance(err, DataSetError):
+                raise
+            print(f"error: {err}", file=sys.stderr)
+            raise _UsageError from None
+
+    try:
+        return exit_code(run, args)
+    except _UsageError:
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,112 @@
+"""The main job end to end on a tiny world: data with a twin split, stage I, the BEV and the
+BEV + VLM stage IIs, both evaluation tables, the resume, the twin-split blindness bound."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cfjax.experiments import main as M
+from cfjax.experiments.configs import tiny_model
+from cfjax.training import evaluate as ev
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    root = tmp_path_factory.mktemp("main")
+    tiny = tiny_model()
+    overrides = {
+        "data": {"path": str(root / "data"), "synthetic": True, "train_scenes": 16,
+                 "test_scenes": 8, "twin_pairs": 4, "bev_size": 16, "vlm_dim": 8},
+        "model": {"encoder": tiny.encoder, "chain": tiny.chain, "flow": tiny.flow,
+                  "scorer": tiny.scorer, "ddim_steps": 2, "flow__prediction": "sample"},
+        "train": {"stage1_steps": 2, "stage2_steps": 2, "batch_size": 8, "log_every": 1,
+                  "checkpoint_every": 2},
+        "eval": {"num_scenes": 8, "batch_size": 4, "num_pictures": 1},
+    }  # fmt: skip
+    run_dir = root / "run"
+    results = M.main_job(str(run_dir), **overrides)
+    return run_dir, overrides, results
+
+
+def test_main_job_writes_both_tables_with_every_method(job):
+    run_dir, _, results = job
+    assert set(results) == {"test", "twin"}
+    for split, count in (("test", 8), ("twin", 8)):
+        assert list(results[split]) == list(M.METHODS)
+        for summary in results[split].values():
+            assert summary["num_scenes"] == count
+            assert all(np.isfinite(summary[k]) for k in ev.SUBSCORES)
+            assert all(0.0 <= summary[k] <= 1.0 for k in ("tlc", "crc", "extended"))
+            assert summary["extended"] <= summary["pdms"] + 1e-9
+    assert "decision" in results["twin"][M.METHODS[1]]
+    assert "decision" not in results["test"][M.METHODS[1]]
+    table = (run_dir / "eval.md").read_text()
+    assert "ext. PDMS" in table and "ΔPDMS vs row above" in table
+    assert "decision acc." in (run_dir / "eval_twin.md").read_text()
+    for name in ("eval.json", "eval_paired.json", "eval_twin.json", "eval_twin_paired.json"):
+        assert json.loads((run_dir / name).read_text())
+    assert list(json.loads((run_dir / "eval_twin_paired.json").read_text())) == list(M.METHODS[1:])
+    for tag, context in (("bev", "bev"), ("bev_vlm", "bev+vlm")):
+        config = json.loads((run_dir / tag / "config.json").read_text())
+        assert config["model"]["flow_context"] == context
+        assert config["model"]["flow"]["scene_tokens"] == (context == "bev+vlm")
+        assert (run_dir / tag / "stage2" / "checkpoints").is_dir()
+    assert not (run_dir / "bev_vlm" / "stage1").exists()  # one stage I, shared
+    assert sorted(p.name for p in (run_dir / "pictures").glob("*.png"))
+    timings = json.loads((run_dir / "timings.json").read_text())
+    assert timings["total"] >= timings["evaluation"] > 0
+
+
+def test_models_blind_to_the_fact_are_right_on_at_most_half_of_the_twins(job):
+    """Both twins of a pair have the same BEV, ego status and DDIM start noise: a planner
+    that reads neither the caption nor the VLM states makes one decision for both, and the
+    pair's two scenes want opposite ones."""
+    _, _, results = job
+    for method in M.METHODS[:3]:  # constant velocity, Chain only, Chain + Flow (BEV)
+        assert results["twin"][method]["decision"] <= 0.5 + 1e-9, method
+
+
+def test_running_the_main_job_again_resumes_and_gives_the_same_tables(job):
+    run_dir, overrides, results = job
+    again = M.main_job(str(run_dir), **overrides)
+    assert again == results
+
+
+def test_evaluate_cli_reproduces_the_main_jobs_rows(job, capsys):
+    from cfjax.experiments import evaluate as E
+
+    run_dir, _, results = job
+    argv = [str(run_dir / "bev_vlm"), "--split", "twin", "--batch-size", "4"]
+    assert E.main(argv) == 0
+    report = json.loads((run_dir / "bev_vlm" / "evaluate" / "twin.json").read_text())
+    (summary,) = report.values()
+    want = results["twin"][M.METHODS[3]]
+    assert summary.keys() == want.keys()
+    np.testing.assert_allclose([summary[k] for k in want], list(want.values()), rtol=1e-6)
+    assert "decision acc." in capsys.readouterr().out
+    assert E.main([str(run_dir / "bev"), "--batch-size", "4"]) == 0  # the BEV row, test split
+    (summary,) = json.loads((run_dir / "bev" / "evaluate" / "test.json").read_text()).values()
+    want = results["test"][M.METHODS[2]]
+    np.testing.assert_allclose([summary[k] for k in want], list(want.values()), rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["{run}/nowhere"], "config.json does not exist"),
+        (["{run}/bev", "--split", "val"], "has no val/ split"),
+        (["{run}/bev", "--data-path", "{run}/nodata"], "no data set at"),
+        (["{run}/bev", "--step", "7"], "has no step 7"),
+        (["{run}/bev", "--num-scenes", "-1"], "--num-scenes: got -1"),
+    ],
+)
+def test_evaluate_cli_names_a_bad_run_split_or_option(job, capsys, argv, says):
+    from cfjax.experiments import evaluate as E
+
+    run_dir = job[0]
+    assert E.main([a.format(run=run_dir) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert says in err and len(err.strip().splitlines()) == 1, err
