@@ -191,7 +191,12 @@ def main() -> None:
     config = dataclasses.replace(
         config,
         data=dataclasses.replace(
-            config.data, path=str(data), synthetic=True, train_scenes=128, test_scenes=16
+            config.data,
+            path=str(data),
+            synthetic=True,
+            train_scenes=128,
+            test_scenes=16,
+            twin_pairs=0,
         ),
     )
     manifest = P.ensure_dataset(config.data)

@@ -52,9 +52,9 @@ cfjax.enable_compilation_cache()  # .cache/jax: a second run of this notebook co
 
 # %%
 repo = pathlib.Path(cfjax.__file__).resolve().parents[1]  # the checkout holding cfjax/
-# `make train` writes runs/main (the full model in runs/main/vlm); the quickstart config
+# `make train` writes runs/main (the full model in runs/main/bev_vlm); the quickstart config
 # writes runs/quickstart.
-runs = [repo / "runs" / "quickstart", repo / "runs" / "main" / "vlm"]
+runs = [repo / "runs" / "quickstart", repo / "runs" / "main" / "bev_vlm"]
 found = None
 for run in runs:
     try:
@@ -79,7 +79,7 @@ if found is None:
         base,
         workdir=str(folder / "run"),
         data=dataclasses.replace(base.data, path=str(folder / "data"), synthetic=True,
-                                 train_scenes=64, test_scenes=16),
+                                 train_scenes=64, test_scenes=16, twin_pairs=0),
         model=dataclasses.replace(base.model, use_flow=False),
         train=dataclasses.replace(base.train, stage1_steps=steps, stage2_steps=0, batch_size=8,
                                   base_lr=1e-3, log_every=10, checkpoint_every=1000),

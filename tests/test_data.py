@@ -86,6 +86,18 @@ def test_batches_have_static_shapes_and_masks(split_dir):
         assert not np.any(np.asarray(batch["vlm_hidden"], np.float32)[~batch["vlm_mask"]])
 
 
+def test_withheld_vlm_states_leave_every_other_field_unchanged(split_dir):
+    plain = next(make_iterator(split_dir, batch_size=4, seed=0))
+    withheld = next(make_iterator(split_dir, batch_size=4, seed=0, withhold_vlm=True))
+    assert plain.keys() == withheld.keys() and plain["vlm_mask"].any()
+    for k in plain:
+        assert withheld[k].shape == plain[k].shape and withheld[k].dtype == plain[k].dtype, k
+        if k in ("vlm_hidden", "vlm_mask", "vlm_length"):
+            assert not np.any(np.asarray(withheld[k], np.float32)), k
+        else:
+            np.testing.assert_array_equal(withheld[k], plain[k], err_msg=k)
+
+
 def test_iterator_resumes_at_same_element(split_dir):
     it = make_iterator(split_dir, batch_size=3, seed=4)
     for _ in range(5):  # crosses an epoch boundary (12 scenes = 4 batches)

@@ -22,8 +22,10 @@ def job(tmp_path_factory):
                  "test_scenes": 8, "twin_pairs": 4, "bev_size": 16, "vlm_dim": 8},
         "model": {"encoder": tiny.encoder, "chain": tiny.chain, "flow": tiny.flow,
                   "scorer": tiny.scorer, "ddim_steps": 2, "flow__prediction": "sample"},
+        # Online PDM targets off: the PDM score inlined in three train steps would be most
+        # of this test's compile time; they are trained with in test_real_training.
         "train": {"stage1_steps": 2, "stage2_steps": 2, "batch_size": 8, "log_every": 1,
-                  "checkpoint_every": 2},
+                  "checkpoint_every": 2, "online_pdm_targets": False},
         "eval": {"num_scenes": 8, "batch_size": 4, "num_pictures": 1},
     }  # fmt: skip
     run_dir = root / "run"
@@ -49,12 +51,14 @@ def test_main_job_writes_both_tables_with_every_method(job):
     for name in ("eval.json", "eval_paired.json", "eval_twin.json", "eval_twin_paired.json"):
         assert json.loads((run_dir / name).read_text())
     assert list(json.loads((run_dir / "eval_twin_paired.json").read_text())) == list(M.METHODS[1:])
-    for tag, context in (("bev", "bev"), ("bev_vlm", "bev+vlm")):
+    # one network; the BEV row is it with the VLM states withheld
+    for tag, withheld in (("bev", True), ("bev_vlm", False)):
         config = json.loads((run_dir / tag / "config.json").read_text())
-        assert config["model"]["flow_context"] == context
-        assert config["model"]["flow"]["scene_tokens"] == (context == "bev+vlm")
+        assert config["model"]["flow_context"] == "bev+vlm"
+        assert config["model"]["flow"]["scene_tokens"] is True
+        assert config["data"]["withhold_vlm"] is withheld
         assert (run_dir / tag / "stage2" / "checkpoints").is_dir()
-    assert not (run_dir / "bev_vlm" / "stage1").exists()  # one stage I, shared
+    assert not (run_dir / "bev" / "stage1").exists()  # one stage I, shared
     assert sorted(p.name for p in (run_dir / "pictures").glob("*.png"))
     timings = json.loads((run_dir / "timings.json").read_text())
     assert timings["total"] >= timings["evaluation"] > 0

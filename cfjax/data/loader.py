@@ -543,6 +543,19 @@ def _positive_int(value) -> bool:
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1
 
 
+class _WithholdVLM(grain.transforms.Map):
+    """The scene with no VLM states: every token masked (vlm_mask False, vlm_length 0) and
+    zeroed, so that a model reading them gets nothing from them (the BEV-only ablation of a
+    VLM-reading model: same network, same shapes, the VLM input removed)."""
+
+    def map(self, element):
+        out = dict(element)
+        out["vlm_hidden"] = np.zeros_like(element["vlm_hidden"])
+        out["vlm_mask"] = np.zeros_like(element["vlm_mask"])
+        out["vlm_length"] = np.zeros_like(element["vlm_length"])
+        return out
+
+
 def make_dataset(
     path: str | list[str],
     batch_size: int,
@@ -555,6 +568,7 @@ def make_dataset(
     drop_remainder: bool = True,
     on_bad_scene: BadScene = "raise",
     check: bool = True,
+    withhold_vlm: bool = False,
 ) -> grain.MapDataset:
     """grain pipeline: source -> seeded shuffle (reshuffled every epoch) -> repeat ->
     per-process slice -> pad -> batch.
@@ -565,6 +579,7 @@ def make_dataset(
     global batch i (the processes' batches i together) holds the same scenes as batch i of a
     1-process run with batch_size x count, whatever the process count. num_epochs None repeats
     forever. on_bad_scene / check: see `SceneSource`; the source is `dataset.scene_source`.
+    withhold_vlm: give every scene without its VLM states (`_WithholdVLM`).
     Raises ValueError when a finite number of epochs gives no full batch (drop_remainder).
     """
     if not _positive_int(batch_size):
@@ -597,6 +612,8 @@ def make_dataset(
     if shard_count > 1:
         ds = ds[shard_index::shard_count]
     ds = ds.map(_Pad(pad, source.bev_size or 64, source.vlm_dim))
+    if withhold_vlm:
+        ds = ds.map(_WithholdVLM())
     ds = ds.batch(batch_size, drop_remainder=drop_remainder)
     ds.scene_source = source
     return ds

@@ -16,6 +16,8 @@ import dataclasses
 import pathlib
 import sys
 
+import tyro
+
 PROG = "cfjax-evaluate"
 
 
@@ -23,7 +25,7 @@ PROG = "cfjax-evaluate"
 class EvaluateArgs:
     """What to evaluate and on which scenes."""
 
-    run_dir: str
+    run_dir: tyro.conf.Positional[str]
     """Run folder written by cfjax-train or the main job (config.json, stage1/, stage2/)."""
     split: str = "test"
     """Split of the data set to plan on (a folder of it: test, twin, ...)."""
@@ -116,8 +118,6 @@ class _UsageError(Exception):
 
 
 def main(argv: list[str] | None = None) -> int:
-    import tyro
-
     from cfjax.experiments.launch import enable_compilation_cache, exit_code
 
     argv = sys.argv[1:] if argv is None else argv

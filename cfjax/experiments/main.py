@@ -3,9 +3,13 @@
 1. generate the synthetic data set if it is missing (data/synth): train, test and a twin
    split (pairs of scenes whose model inputs differ only in one semantic fact, which only the
    caption and so the VLM states carry);
-2. stage I (Chain + scorer) with the `quickstart` config, then two stage IIs from it: a Flow
-   that cross-attends to the BEV scene tokens alone (Table 3's "Chain + DiT"), and one that
-   cross-attends to the scene tokens and the VLM hidden states together (ChainFlow-VLA);
+2. stage I (Chain + scorer) with the `quickstart` config, then two stage IIs from it, of one
+   network whose Flow cross-attends to the BEV scene tokens and the VLM hidden states
+   together (`flow_context` "bev+vlm"): ChainFlow-VLA, and its BEV-only ablation (Table 3's
+   "Chain + DiT"), trained and evaluated with the VLM states withheld (every VLM token masked
+   out, `--data.withhold-vlm`). The two differ only in that input: same architecture, same
+   initialisation, data order and noise; and one compiled train step and planner serve both
+   (the second is a compilation-cache hit);
 3. evaluate on the test split and on the twin split with the JAX PDM score and print two
    tables: constant-velocity baseline, Chain only (stage I), Chain + Flow (BEV), Chain + Flow
    (BEV + VLM). The test table adds the extended score's columns (traffic-light and
@@ -14,9 +18,9 @@
    on at most half of the twin scenes: both twins of a pair see the same inputs).
 
 Everything lands in runs/main (eval.json / eval_paired.json / eval.md for the test split,
-eval_twin.* for the twin split, pictures/, timings.json; the two sub-runs bev/ and bev_vlm/
+eval_twin.* for the twin split, pictures/, timings.json; the two sub-runs bev_vlm/ and bev/
 with config.json, per-stage metrics and checkpoints, each loadable with
-`cfjax.load_planner`; stage I lives in bev/). Running it again resumes: finished stages are
+`cfjax.load_planner`; stage I lives in bev_vlm/). Running it again resumes: finished stages are
 loaded, not retrained; a changed config is refused (`--overwrite` starts over,
 `--allow-config-change` continues anyway).
 Each method's row of a table also gives its PDMS minus the row above's, paired scene by
@@ -83,20 +87,21 @@ def main_job(
     root, manifest = P.prepare(config, how="python -m experiments.main --overwrite")
     timings = {"data": time.perf_counter() - start}
 
-    runs = {}
+    runs, configs = {}, {}
     stage_one = None
-    for tag, context in (("bev", "bev"), ("bev_vlm", "bev+vlm")):
+    model = with_model(config.model, flow_context="bev+vlm")
+    for tag, withhold in (("bev_vlm", False), ("bev", True)):
         t = time.perf_counter()
         sub = dataclasses.replace(
-            config, workdir=str(root / tag), model=with_model(config.model, flow_context=context)
-        )
+            config, workdir=str(root / tag), model=model,
+            data=dataclasses.replace(config.data, withhold_vlm=withhold),
+        )  # fmt: skip
         P.write_config(root / tag, sub, manifest)  # each sub-run loads with cfjax.load_planner
         first, second, _ = P.train_stages(sub, root / tag, manifest, stage_one)
+        label = "stage II (BEV)" if stage_one else "stage I + stage II (BEV + VLM)"
         stage_one = stage_one or first
-        runs[tag] = second
-        timings[f"stage II ({context})" if tag != "bev" else "stage I + stage II (bev)"] = (
-            time.perf_counter() - t
-        )
+        runs[tag], configs[tag] = second, sub
+        timings[label] = time.perf_counter() - t
 
     t = time.perf_counter()
     lead = jax.process_index() == 0
@@ -114,12 +119,13 @@ def main_job(
     evaluations = {split: {} for split in splits}
     for split, n in splits.items():
         evaluations[split][METHODS[0]] = ev.evaluate_constant_velocity(config, n, split)
-        models = (stage_one, runs["bev"], runs["bev_vlm"])
-        for name, result in zip(METHODS[1:], models):
+        models = ((stage_one, config), (runs["bev"], configs["bev"]),
+                  (runs["bev_vlm"], configs["bev_vlm"]))  # fmt: skip
+        for name, (result, sub) in zip(METHODS[1:], models):
             state = nnx.merge_state(result.params, result.frozen)
             keep = config.eval.num_pictures if split == "test" else 0
             evaluations[split][name] = ev.evaluate_model(
-                config, result.graphdef, state, n, keep_examples=keep, desc=f"{name} ({split})",
+                sub, result.graphdef, state, n, keep_examples=keep, desc=f"{name} ({split})",
                 split=split,
             )  # fmt: skip
             tag = name.split(" (")[0].replace(" ", "_").replace("+", "plus").lower()

@@ -93,6 +93,9 @@ class DataConfig:
     """Width of the VLM hidden states: of a generated set, and what the data set must have."""
     num_threads: int = 0
     """Background threads that read and pad training scenes (0: in the training thread)."""
+    withhold_vlm: bool = False
+    """Give the model no VLM states (every token masked and zeroed) in training and
+    evaluation: the BEV-only ablation of a model that reads them."""
     skip_bad_scenes: bool = False
     """Leave out scenes that fail the schema checks (counted, reported); default: stop."""
 
@@ -106,7 +109,7 @@ class DataConfig:
         _check_ints(self, "data", {"train_scenes": 1, "test_scenes": 1, "seed": 0,
                                    "bev_size": 8, "vlm_dim": 1, "num_threads": 0,
                                    "twin_pairs": 0})  # fmt: skip
-        _check_bools(self, "data", ("skip_bad_scenes",))
+        _check_bools(self, "data", ("skip_bad_scenes", "withhold_vlm"))
 
     @property
     def on_bad_scene(self) -> str:

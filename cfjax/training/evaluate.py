@@ -143,7 +143,7 @@ def test_batches(config: RunConfig, num_scenes: int, split: str = "test") -> Ite
     path = pathlib.Path(config.data.path) / split
     it = make_iterator(
         str(path), config.eval.batch_size, shuffle=False, num_epochs=1, drop_remainder=True,
-        on_bad_scene=config.data.on_bad_scene,
+        on_bad_scene=config.data.on_bad_scene, withhold_vlm=config.data.withhold_vlm,
     )  # fmt: skip
     n = 0
     for batch in it:

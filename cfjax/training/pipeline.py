@@ -235,6 +235,7 @@ def _stage_spec(
             str(pathlib.Path(config.data.path) / "train"), t.batch_size // count,
             seed=t.seed + stage, shard_index=process, shard_count=count,
             num_threads=config.data.num_threads, on_bad_scene=config.data.on_bad_scene,
+            withhold_vlm=config.data.withhold_vlm,
         )  # fmt: skip
 
     def validate(graphdef, params, frozen):
