@@ -30,7 +30,8 @@ MANIFEST = {"world": {"bev": {"size": 64}, "vlm_dim": 48}, "bev_channels": list(
 
 def test_registry_names_and_typo_suggestion():
     for name in ("quickstart", "debug", "paper", "table3_chain_only", "table3_chain_dit_bev",
-                 "table3_chain_dit_vlm", "table4_trajectory", "table4_blocks8",
+                 "table3_chain_dit_vlm", "table3_chain_dit_bev_vlm", "table4_trajectory",
+                 "table4_blocks8",
                  "table5_ddim2", "table5_ddim16"):  # fmt: skip
         assert configs.get_config(name).name == name
     with pytest.raises(KeyError, match="Did you mean 'quickstart'"):

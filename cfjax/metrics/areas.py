@@ -324,11 +324,14 @@ def per_proposal(fn):
 def ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config: PDMConfig):
     """`ego_areas` for every proposal of every scene through exact tiers.
 
-    Tier 1 tests every window with the small budget; the windows that overflow it (at most
-    `second_chance_fraction` of them, compacted) are redone with the second-chance budget.
-    Only if that does not suffice does a lax.cond redo every window with the second-chance
-    budget and, if that overflows too, test every ring: the result never depends on the
-    settings, only the time does.
+    Tier 1 tests every window with the small budget; the windows that overflow it are
+    redone with the second-chance budget, compacted, `second_chance_fraction` of the
+    windows per pass of a loop (one pass in the common case). Only if some window overflows
+    that too does a lax.cond test every ring: the result never depends on the settings, only
+    the time does.
+    Why a loop of passes and not one pass plus a fallback that redoes every window: each
+    tier is then traced and compiled once (the second tier at two sizes was a third of the
+    score's compile time).
     """
     bsz, n, t = states.shape[:3]
     n_poly = scenes.polygon_layer.shape[-1]
@@ -358,25 +361,32 @@ def ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config:
         picked = _pick_polygons(tables, b, near, budget.polygons)  # slot None: a leafless tree
         return jax.vmap(functools.partial(_window_areas, budget=budget))(*picked, points, lo, hi)
 
-    def finish(areas):  # (n_windows, S) each -> (B, N, T) each
-        return tuple(a.reshape(bsz, n, w * s)[..., :t] for a in areas)
-
     def clamp(polygons, edges):
         return _Budget(min(polygons, n_poly, 32), edges)
 
     second = clamp(config.second_chance_polygons, config.second_chance_edges)
-
-    def every_window_second():
-        areas, overflow = run(second)
-        return lax.cond(jnp.any(overflow), full, lambda: finish(areas))
-
     areas, overflow = run(clamp(config.polygons_per_window, config.edges_per_window))
     capacity = min(n_windows, max(1, math.ceil(config.second_chance_fraction * n_windows)))
-    redo = jnp.nonzero(overflow, size=capacity, fill_value=n_windows)[0]
-    redo_areas, redo_overflow = run(second, jnp.minimum(redo, n_windows - 1))
-    areas = tuple(a.at[redo].set(r, mode="drop") for a, r in zip(areas, redo_areas))
-    failed = (jnp.sum(overflow) > capacity) | jnp.any(redo_overflow & (redo < n_windows))
-    return lax.cond(failed, every_window_second, lambda: finish(areas))
+    # The overflowing windows in index order, padded to whole passes with n_windows.
+    n_passes = -(-n_windows // capacity)
+    redo_all = jnp.nonzero(overflow, size=n_passes * capacity, fill_value=n_windows)[0]
+    n_redo = jnp.sum(overflow)
+
+    def one_pass(i, carry):
+        areas, failed = carry
+        redo = lax.dynamic_slice(redo_all, (i * capacity,), (capacity,))
+        redo_areas, redo_overflow = run(second, jnp.minimum(redo, n_windows - 1))
+        areas = tuple(a.at[redo].set(r, mode="drop") for a, r in zip(areas, redo_areas))
+        return areas, failed | jnp.any(redo_overflow & (redo < n_windows))
+
+    areas, failed = lax.fori_loop(
+        0, (n_redo + capacity - 1) // capacity, one_pass, (areas, jnp.zeros((), bool))
+    )
+
+    def finish():  # (n_windows, S) each -> (B, N, T) each
+        return tuple(a.reshape(bsz, n, w * s)[..., :t] for a in areas)
+
+    return lax.cond(failed, full, finish)
 
 
 __all__ = [

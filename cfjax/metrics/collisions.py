@@ -224,10 +224,14 @@ def _near_agents(
 
 def collisions_batch(scenes: PDMScene, states, areas, config: PDMConfig):
     """`_collisions` for every proposal, over only the agents of each scene that can meet
-    one of its proposals (`_near_agents`; at most `config.agents_per_scene`); an agent left
-    out meets no ego box, so it changes neither score. If some scene has more, every agent
-    is tested (lax.cond). Why per scene and not per proposal: the agent-only terms (corners,
-    normals, projections) are then computed once per scene, not once per proposal."""
+    one of its proposals (`_near_agents`); an agent left out meets no ego box, so it changes
+    neither score. The near agents are tested `config.agents_per_scene` at a time, in a loop
+    of passes (one pass unless some scene has more), and the passes combined by `min`: every
+    score is a min (NC, the first steps) or 1 - any (TTC) over agents.
+    Why per scene and not per proposal: the agent-only terms (corners, normals, projections)
+    are then computed once per scene, not once per proposal. Why a loop of passes and not a
+    lax.cond to every agent: the collision tests are then traced and compiled once.
+    """
     n_agents = scenes.agent_type.shape[-1]
     corners = _agent_corners(scenes)  # (B, A, 51, 4, 2)
 
@@ -242,18 +246,27 @@ def collisions_batch(scenes: PDMScene, states, areas, config: PDMConfig):
     extent = _agent_extent(scenes, corners)
     per_scene = jax.vmap(_near_agents, in_axes=(None, None, 0, None))
     near = jax.vmap(per_scene, in_axes=(0, 0, 0, None))(extent, scenes.agent_valid, states, config)
-    pick, n_near = first_true(jnp.any(near, axis=1), k)  # (B, k), unused slots -> A
-    safe = jnp.minimum(pick, n_agents - 1)
+    near = jnp.any(near, axis=1)  # (B, A)
+    n_passes = -(-n_agents // k)
+    padded = jnp.pad(near, ((0, 0), (0, n_passes * k - n_agents)))  # never picked
+    pick_all, n_near = first_true(padded, n_passes * k)  # (B, passes * k), unused -> >= A
 
-    def take(x):  # (B, A, ...) -> (B, k, ...)
-        return jnp.take_along_axis(x, safe.reshape(safe.shape + (1,) * (x.ndim - 2)), axis=1)
+    def one_pass(i, best):
+        pick = lax.dynamic_slice_in_dim(pick_all, i * k, k, axis=1)  # (B, k)
+        safe = jnp.minimum(pick, n_agents - 1)
 
-    def culled():
+        def take(x):  # (B, A, ...) -> (B, k, ...)
+            return jnp.take_along_axis(x, safe.reshape(safe.shape + (1,) * (x.ndim - 2)), axis=1)
+
         subset = {name: take(getattr(scenes, name)) for name in _AGENT_FIELDS}
         subset["agent_type"] = jnp.where(pick < n_agents, subset["agent_type"], -1)  # unused
-        return over(scenes.replace(**subset), take(corners))
+        scores = over(scenes.replace(**subset), take(corners))
+        return {name: jnp.minimum(best[name], scores[name]) for name in best}
 
-    return lax.cond(jnp.any(n_near > k), lambda: over(scenes, corners), culled)
+    # What every score is with no agent: nothing counted.
+    ones = jnp.ones(states.shape[:2], states.dtype)
+    none = {"nc": ones, "collision_time": ones * jnp.inf, "ttc": ones, "ttc_time": ones * jnp.inf}
+    return lax.fori_loop(0, (jnp.max(n_near) + k - 1) // k, one_pass, none)
 
 
 __all__ = [

@@ -38,14 +38,15 @@ class PDMConfig:
     # Performance only (results are exact either way, see `areas.ego_areas_batch`): per
     # window of 41 / cull_windows steps, the polygon rings tested after the bounding-box cull
     # and the edges tested after the edge cull (`areas._window_areas`); None tests every ring
-    # / every edge of those. Windows over budget (at most second_chance_fraction of them) are
-    # redone with the second-chance budget.
+    # / every edge of those. Windows over budget are redone with the second-chance budget,
+    # second_chance_fraction of the windows per pass (one pass where that many suffice).
     polygons_per_window: int | None = 8
     edges_per_window: int | None = None
     cull_windows: int = 4
     second_chance_polygons: int = 16
     second_chance_edges: int | None = None
     second_chance_fraction: float = 0.05
-    # NC / TTC test only the agents that can meet a proposal of the scene, at most this many
-    # per scene (None: every agent); see `collisions.collisions_batch`.
+    # NC / TTC test only the agents that can meet a proposal of the scene, this many per scene
+    # per pass (one pass where that many suffice; None: every agent at once); see
+    # `collisions.collisions_batch`.
     agents_per_scene: int | None = 8
