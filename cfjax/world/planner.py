@@ -165,15 +165,6 @@ def idm_rollout(
     return out_s, out_v
 
 
-def _interp_rows(x: np.ndarray, grid: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """np.interp of x[r] on (grid, values[r]) for every row r at once (clamped at the ends)."""
-    xc = np.clip(x, grid[0], grid[-1])
-    i = np.clip(np.searchsorted(grid, xc) - 1, 0, len(grid) - 2)
-    w = (xc - grid[i]) / np.maximum(grid[i + 1] - grid[i], 1e-12)
-    rows = np.arange(values.shape[0])
-    return values[rows, i] * (1.0 - w) + values[rows, i + 1] * w
-
-
 def row_poses(
     route: Path, offset: np.ndarray, s: np.ndarray, v: np.ndarray, cache: dict | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
