@@ -26,6 +26,7 @@ STEPS = (
     "loader batch",
     "jit(pdm_score)",
     "ChainFlow(small) eager",
+    "jit_init(ChainFlow(small))",
     "jit(plan)",
 )
 
@@ -67,6 +68,14 @@ def _child(data: str) -> None:
     model = timed(
         "ChainFlow(small) eager",
         lambda: cf.ChainFlow(cf.ChainFlowConfig.small(bev_channels=8), rngs=nnx.Rngs(0)),
+        False,
+    )
+    from cfjax.models.layers import jit_init
+
+    small = cf.ChainFlowConfig.small(bev_channels=8)
+    timed(
+        "jit_init(ChainFlow(small))",
+        lambda: jit_init(lambda: cf.ChainFlow(small, rngs=nnx.Rngs(0))),
         False,
     )
     graphdef, state = nnx.split(model)
