@@ -59,7 +59,9 @@ def test_main_job_writes_both_tables_with_every_method(job):
         assert config["data"]["withhold_vlm"] is withheld
         assert (run_dir / tag / "stage2" / "checkpoints").is_dir()
     assert not (run_dir / "bev" / "stage1").exists()  # one stage I, shared
-    assert sorted(p.name for p in (run_dir / "pictures").glob("*.png"))
+    pictures = sorted(p.name for p in (run_dir / "pictures").glob("*.png"))
+    assert pictures == ["chain_flow_bev_00.png", "chain_flow_bev_vlm_00.png",
+                        "chain_only_stage_i_00.png"], pictures  # fmt: skip
     timings = json.loads((run_dir / "timings.json").read_text())
     assert timings["total"] >= timings["evaluation"] > 0
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import sys
 import time
 import warnings
@@ -128,7 +129,7 @@ def main_job(
                 sub, result.graphdef, state, n, keep_examples=keep, desc=f"{name} ({split})",
                 split=split,
             )  # fmt: skip
-            tag = name.split(" (")[0].replace(" ", "_").replace("+", "plus").lower()
+            tag = re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")  # one file name per row
             if lead and keep:
                 ev.draw_examples(evaluations[split][name].examples, root / "pictures", tag)
     results = {s: {m: e.summary for m, e in by.items()} for s, by in evaluations.items()}
