@@ -43,8 +43,6 @@ class EvaluateArgs:
 
 def evaluate_run(args: EvaluateArgs) -> dict:
     """Evaluate (module docstring); returns the summary and writes the report."""
-    import json
-
     from cfjax.training import evaluate as ev
     from cfjax.training import pipeline as P
     from cfjax.training.config import DataSetError
@@ -56,13 +54,12 @@ def evaluate_run(args: EvaluateArgs) -> dict:
             raise ValueError(f"{flag}: got {value!r}, wanted an integer >= {low}")
     step = None if args.step < 0 else args.step
     graphdef, state, config = P.load_planner(args.run_dir, step)
-    data = dataclasses.replace(config.data, path=args.data_path or config.data.path)
+    # synthetic=False: evaluation reads a data set, it never generates one
+    data = dataclasses.replace(
+        config.data, path=args.data_path or config.data.path, synthetic=False
+    )
+    manifest = P.ensure_dataset(data)
     manifest_path = pathlib.Path(data.path) / "manifest.json"
-    if not manifest_path.is_file():
-        raise DataSetError(
-            f"no data set at {data.path} ({manifest_path} is missing); pass --data-path"
-        )
-    manifest = json.loads(manifest_path.read_text())
     have = P.split_scenes(manifest, args.split)
     if have < 1 or not (pathlib.Path(data.path) / args.split).is_dir():
         raise DataSetError(
@@ -90,14 +87,10 @@ def evaluate_run(args: EvaluateArgs) -> dict:
 
 def _check_fits(config, manifest: dict, path: pathlib.Path) -> None:
     """The data set's schema, BEV raster and VLM width are those the planner was built for."""
-    from cfjax.data.schema import SCHEMA_VERSION
     from cfjax.training.config import DataSetError, for_dataset
+    from cfjax.training.pipeline import check_schema_version
 
-    if manifest.get("schema_version") != SCHEMA_VERSION:
-        raise DataSetError(
-            f"{path}: schema_version {manifest.get('schema_version')!r}, this cfjax reads "
-            f"{SCHEMA_VERSION}; regenerate or convert the data set (docs/schema.md)"
-        )
+    check_schema_version(manifest, path.parent)
     try:
         built = for_dataset(config.model, manifest)
     except (KeyError, TypeError) as err:

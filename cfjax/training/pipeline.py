@@ -124,20 +124,25 @@ def split_scenes(manifest: dict, split: str) -> int:
     return scenes if isinstance(scenes, int) and not isinstance(scenes, bool) else 0
 
 
-def check_dataset(config: RunConfig, manifest: dict) -> None:
-    """Everything about the data set and the mesh that would otherwise fail at the first or
-    the last step: splits present, enough scenes for one batch, batch divisible by the
-    processes and devices, the data set's BEV size and VLM width as the config says, a BEV
-    size the encoder's patch size divides."""
+def check_schema_version(manifest: dict, path: pathlib.Path) -> None:
+    """The data set at `path` is in the schema version this cfjax reads."""
     from cfjax.data.schema import SCHEMA_VERSION
 
-    path, t, e = pathlib.Path(config.data.path), config.train, config.eval
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
         raise DataSetError(
             f"{path / 'manifest.json'}: schema_version {version!r}, this cfjax reads "
             f"{SCHEMA_VERSION}; convert the data set (docs/schema.md)"
         )
+
+
+def check_dataset(config: RunConfig, manifest: dict) -> None:
+    """Everything about the data set and the mesh that would otherwise fail at the first or
+    the last step: splits present, enough scenes for one batch, batch divisible by the
+    processes and devices, the data set's BEV size and VLM width as the config says, a BEV
+    size the encoder's patch size divides."""
+    path, t, e = pathlib.Path(config.data.path), config.train, config.eval
+    check_schema_version(manifest, path)
     scenes = {}
     for split in ("train", "test"):
         scenes[split] = split_scenes(manifest, split)
