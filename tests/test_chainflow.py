@@ -15,7 +15,7 @@ from flax import nnx
 from cfjax.models import chainflow as cf
 from cfjax.models import convert
 from cfjax.models import torch_convert as tc
-from cfjax.training.objectives import stage_one_loss
+from cfjax.training.objectives import stage_one_loss, stage_two_loss
 
 BEV_CHANNELS, BEV_SIZE, VLM_DIM = 3, 16, 24
 
@@ -246,6 +246,32 @@ def test_stage_one_trains_lora_and_heads_only():
     assert cf.trainable_filter(config, 2) is nnx.Param
     not_pretrained = dataclasses.replace(config, encoder_pretrained=False)
     assert cf.trainable_filter(not_pretrained, 1) is nnx.Param
+
+
+@pytest.mark.parametrize("stage", [1, 2])
+def test_a_vlm_reading_scorer_trains_on_the_vlm_states(stage):
+    # With serial_vlm_context the scorer cross-attends the VLM states after the scene tokens;
+    # both training objectives must hand it the batch's states (they once called it without,
+    # which raised), so its VLM projection gets a gradient and the loss depends on the states.
+    scorer = dataclasses.replace(small_config().scorer, serial_vlm_context=True, vlm_dim=VLM_DIM)
+    config = small_config(use_flow=stage == 2, scorer=scorer)
+    model = random_model(config, 11)
+    graphdef, params = nnx.split(model)
+    batch = fake_batch(2, config)
+    objective = stage_one_loss if stage == 1 else stage_two_loss
+    key = jax.random.key(0)
+
+    def scorer_loss(params, vlm_hidden):
+        terms = objective(nnx.merge(graphdef, params), {**batch, "vlm_hidden": vlm_hidden},
+                          key, False)[1]  # fmt: skip
+        return terms["scorer"]
+
+    grad_fn = jax.jit(jax.value_and_grad(scorer_loss))
+    loss, grads = grad_fn(params, batch["vlm_hidden"])
+    projector = nnx.to_flat_state(grads["scorer"]["vlm_projector"])
+    assert projector and all(float(jnp.abs(g.get_value()).sum()) > 0 for _, g in projector)
+    other, _ = grad_fn(params, batch["vlm_hidden"] + 1.0)
+    assert np.isfinite(float(loss)) and float(loss) != float(other)
 
 
 def test_flow_context_chooses_what_the_flow_reads():

@@ -64,6 +64,13 @@ def main_config(run_dir: str = "runs/main", **overrides):
     return dataclasses.replace(config, name="main", workdir=run_dir)
 
 
+def stage_one_reads_vlm(model) -> bool:
+    """Whether stage I (Chain + scorer, no Flow) reads the VLM states: with the scorer's
+    `serial_vlm_context` (the release's option: its modes cross-attend the VLM states after
+    the scene tokens)."""
+    return bool(model.scorer.serial_vlm_context)
+
+
 def main_job(
     run_dir: str = "runs/main", overwrite: bool = False, allow_config_change: bool = False,
     **overrides,
@@ -88,9 +95,11 @@ def main_job(
     root, manifest = P.prepare(config, how="python -m experiments.main --overwrite")
     timings = {"data": time.perf_counter() - start}
 
-    runs, configs = {}, {}
-    stage_one = None
+    runs, configs, stage_ones = {}, {}, {}
     model = with_model(config.model, flow_context="bev+vlm")
+    # A scorer that reads the VLM states learns from them in stage I already: the BEV row then
+    # trains its own stage I with the states withheld, or it would inherit what they taught.
+    shared_stage_one = not stage_one_reads_vlm(model)
     for tag, withhold in (("bev_vlm", False), ("bev", True)):
         t = time.perf_counter()
         sub = dataclasses.replace(
@@ -98,11 +107,16 @@ def main_job(
             data=dataclasses.replace(config.data, withhold_vlm=withhold),
         )  # fmt: skip
         P.write_config(root / tag, sub, manifest)  # each sub-run loads with cfjax.load_planner
-        first, second, _ = P.train_stages(sub, root / tag, manifest, stage_one)
-        label = "stage II (BEV)" if stage_one else "stage I + stage II (BEV + VLM)"
-        stage_one = stage_one or first
-        runs[tag], configs[tag] = second, sub
-        timings[label] = time.perf_counter() - t
+        given = stage_ones.get("bev_vlm") if shared_stage_one else None
+        stage_ones[tag], runs[tag], _ = P.train_stages(sub, root / tag, manifest, given)
+        configs[tag] = sub
+        row = "BEV + VLM" if tag == "bev_vlm" else "BEV"
+        timings[f"stage II ({row})" if given else f"stage I + stage II ({row})"] = (
+            time.perf_counter() - t
+        )
+    # The Chain-only row is the stage I blind to the VLM states whenever there are two.
+    stage_one = stage_ones["bev"] if not shared_stage_one else stage_ones["bev_vlm"]
+    chain_config = configs["bev"] if not shared_stage_one else config
 
     t = time.perf_counter()
     lead = jax.process_index() == 0
@@ -120,7 +134,7 @@ def main_job(
     evaluations = {split: {} for split in splits}
     for split, n in splits.items():
         evaluations[split][METHODS[0]] = ev.evaluate_constant_velocity(config, n, split)
-        models = ((stage_one, config), (runs["bev"], configs["bev"]),
+        models = ((stage_one, chain_config), (runs["bev"], configs["bev"]),
                   (runs["bev_vlm"], configs["bev_vlm"]))  # fmt: skip
         for name, (result, sub) in zip(METHODS[1:], models):
             state = nnx.merge_state(result.params, result.frozen)
@@ -162,13 +176,27 @@ def main(argv: list[str] | None = None) -> int:
         "--allow-config-change", action="store_true",
         help="resume although the quickstart config changed since the run started",
     )  # fmt: skip
+    parser.add_argument(
+        "--scorer-vlm", action="store_true",
+        help="the scorer cross-attends the VLM states too (the release's serial_vlm_context); "
+        "the BEV row then trains its own stage I with the states withheld",
+    )  # fmt: skip
+    parser.add_argument(
+        "--data-path", default=None,
+        help="the synthetic data set's folder (default data/synth; generated if missing)",
+    )  # fmt: skip
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     from cfjax.experiments.launch import distributed_from_env, exit_code
 
+    overrides = {}
+    if args.scorer_vlm:
+        overrides["model"] = {"scorer__serial_vlm_context": True}
+    if args.data_path:
+        overrides["data"] = {"path": args.data_path}
     distributed_from_env()  # before any JAX computation
     return exit_code(
         main_job, args.run_dir, overwrite=args.overwrite,
-        allow_config_change=args.allow_config_change,
+        allow_config_change=args.allow_config_change, **overrides,
     )  # fmt: skip
 
 

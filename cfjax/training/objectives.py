@@ -53,7 +53,7 @@ def stage_one_loss(model: ChainFlow, batch: dict, key: jax.Array, online_targets
     chain = model.propose(batch, scene, ego, dropout_key=key)
     proposals = chain.proposals
     targets = (pdm_targets if online_targets else _fixed_targets)(batch, proposals)
-    logits = model.score(proposals, scene, ego).logits
+    logits = model.score(proposals, scene, ego, *_vlm(batch)).logits
     total = L.total_loss(
         L.LossWeights.stage_one(), chain.proposal_list, batch["expert"], logits, targets,
         target_long=batch["expert_long"],
@@ -78,13 +78,19 @@ def stage_two_loss(model: ChainFlow, batch: dict, key: jax.Array, online_targets
     )  # fmt: skip
     refined = out.decoded
     targets = (pdm_targets if online_targets else _fixed_targets)(batch, refined)
-    logits = model.score(refined, scene, ego).logits
+    logits = model.score(refined, scene, ego, *_vlm(batch)).logits
     total = L.total_loss(
         L.LossWeights.stage_two(), chain.proposal_list, batch["expert"], logits, targets,
         target_long=batch["expert_long"], pred_eps=out.denoiser_pred,
         target_eps=out.denoiser_target, refined_proposals=refined,
     )  # fmt: skip
     return total.loss, _terms(total, {"target_pdms_mean": _pdms(targets)})
+
+
+def _vlm(batch: dict) -> tuple:
+    """(vlm_hidden, vlm_mask) of the batch, or Nones: the scorer reads them only with
+    `serial_vlm_context`, and `ChainFlow.score` drops them otherwise."""
+    return batch.get("vlm_hidden"), batch.get("vlm_mask")
 
 
 def _pdms(targets: Float[Array, "B K 7"]) -> Float[Array, ""]:
