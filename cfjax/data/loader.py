@@ -53,6 +53,7 @@ from cfjax.metrics.scene import NUM_OBSERVATION_STEPS, PDMScene
 MANIFEST = "manifest.json"
 BadScene = Literal["raise", "skip"]
 _REGENERATE = "regenerate it (python -m cfjax.world.generate --out {root} --overwrite ...)"
+_REPACK = "repack it from its staging files (python -m cfjax.data.navsim pack STAGING {root})"
 
 
 def read_manifest(root: str) -> dict:
@@ -74,9 +75,10 @@ def read_manifest(root: str) -> dict:
         raise IncompleteDatasetError(path, "-", "splits", "the manifest has no 'splits' table; "
                                      + _REGENERATE.format(root=root))  # fmt: skip
     if manifest.get("schema_version") != SCHEMA_VERSION:
+        again = (_REPACK if "navsim" in manifest else _REGENERATE).format(root=root)
         raise SchemaVersionError(
             path, "-", "schema_version", f"data set has schema v{manifest.get('schema_version')}"
-            f", this cfjax reads v{SCHEMA_VERSION}; " + _REGENERATE.format(root=root)
+            f", this cfjax reads v{SCHEMA_VERSION}; " + again
         )  # fmt: skip
     return manifest
 
@@ -480,6 +482,23 @@ def pad_scene(rec: dict, pad: PadConfig, bev_size: int, vlm_dim: int | None = No
         "agent_history_box": agents("agent_history_box"),
         "agent_history_present": agents("agent_history_present", False),
         "reference_poses": rec["reference"].astype(np.float32),
+        **_navsim_extras(rec, pad, n_poly),
+    }
+
+
+def _navsim_extras(rec: dict, pad: PadConfig, n_poly: int) -> dict:
+    """The `navsim` field group of a record, padded (absent for synthetic-world records):
+    token (16,) uint8, timestamp_us int64, polygon_object (P,) int32 (-1 for padding rings)
+    and reference_states (41, 11) float32."""
+    if "polygon_object" not in rec:
+        return {}
+    obj = np.full(pad.polygons, -1, np.int32)
+    obj[:n_poly] = rec["polygon_object"]
+    return {
+        "token": np.asarray(rec["token"], np.uint8),
+        "timestamp_us": np.int64(rec["timestamp_us"]),
+        "polygon_object": obj,
+        "reference_states": rec["reference_states"].astype(np.float32),
     }
 
 

@@ -17,6 +17,14 @@ Schema version history:
        hazard_distance, decision_distance, twin_id / twin_fact / twin_side (twin split);
        expert_long became the release's cubic spline (at t = 0.528 .. 5 s, no longer linear
        at 0.625 s steps), so v1 targets differ too.
+
+Field groups: a kind of data set may carry a group of fields beside `FIELDS`; a shard lists
+its groups in its header ("groups", absent for none) and the reader then requires them. The
+synthetic world writes no group. `navsim` (`NAVSIM_FIELDS`, written by `python -m
+cfjax.data.navsim pack`): the scene token as 16 ASCII bytes (uint8, like `caption`, so a
+record stays plain numbers), the frame-3 time in us, the ring -> map object index (P counts
+rings there: holes and MultiPolygon parts are rings of their object, each repeating the
+object's layer and on-route flag), and the 41-state PDM-Closed reference the score tracks.
 """
 
 from __future__ import annotations
@@ -94,6 +102,47 @@ FIELDS: tuple[Field, ...] = (
 )
 FIELD_BY_NAME = {f.name: f for f in FIELDS}
 
+TOKEN_LENGTH = 16  # NAVSIM scene tokens: 16 lowercase hex digits
+NAVSIM_FIELDS: tuple[Field, ...] = (
+    Field("token", "uint8", (TOKEN_LENGTH,), "NAVSIM scene token (frame-3 lidar_pc), ASCII"),
+    Field("timestamp_us", "int64", (), "frame-3 timestamp [us] (NAVSIM's time grid)"),
+    Field("polygon_object", "int32", ("P",), "map object of each ring, 0 .. objects - 1"),
+    Field(
+        "reference_states",
+        "float32",
+        (41, 11),
+        "PDM-Closed reference 0..4 s at 0.1 s, StateIndex columns, poses in the ego frame",
+    ),
+)
+GROUPS: dict[str, tuple[Field, ...]] = {"navsim": NAVSIM_FIELDS}
+ALL_FIELDS: dict[str, Field] = {
+    **FIELD_BY_NAME,
+    **{f.name: f for group in GROUPS.values() for f in group},
+}
+
+
+def group_fields(groups=()) -> tuple[Field, ...]:
+    """`FIELDS` then the fields of each named group (unknown names raise KeyError)."""
+    out = list(FIELDS)
+    for g in groups:
+        if g not in GROUPS:
+            raise KeyError(f"unknown field group {g!r}; this cfjax knows {sorted(GROUPS)}")
+        out.extend(GROUPS[g])
+    return tuple(out)
+
+
+def encode_token(token: str) -> np.ndarray:
+    """A 16-hex-digit scene token -> uint8 (16,) ASCII codes (the `token` field)."""
+    raw = str(token).encode("ascii")
+    if len(raw) != TOKEN_LENGTH:
+        raise ValueError(f"token {token!r}: {len(raw)} characters, wanted {TOKEN_LENGTH}")
+    return np.frombuffer(raw, np.uint8).copy()
+
+
+def decode_token(codes) -> str:
+    """uint8 (16,) ASCII codes (the `token` field) -> the token string."""
+    return np.asarray(codes, np.uint8).tobytes().decode("ascii")
+
 
 class DataError(ValueError):
     """A data problem; the message names the file, the scene and the field."""
@@ -133,10 +182,13 @@ class MismatchedShardError(DataError):
     the manifest or the other shards, or its scene ids repeat another shard's."""
 
 
-def validate_record(record: dict, file: str = "<memory>", scene: str | int = "?") -> dict:
-    """Check one record against `FIELDS`; returns it. Raises the `DataError` subclasses."""
+def validate_record(
+    record: dict, file: str = "<memory>", scene: str | int = "?", groups=()
+) -> dict:
+    """Check one record against `FIELDS` (and the fields of `groups`); returns it. Raises
+    the `DataError` subclasses."""
     sizes: dict[str, int] = {}
-    for f in FIELDS:
+    for f in group_fields(groups):
         if f.name not in record or record[f.name] is None:
             raise MissingFieldError(file, scene, f.name, "required by schema "
                                     f"v{SCHEMA_VERSION} but absent")  # fmt: skip
@@ -165,4 +217,9 @@ def validate_record(record: dict, file: str = "<memory>", scene: str | int = "?"
     if int(np.sum(record["lane_num_points"])) != sizes["NLP"]:
         raise FieldShapeError(file, scene, "lane_num_points", "does not sum to the "
                               f"{sizes['NLP']} rows of lane_points")  # fmt: skip
+    if "polygon_object" in record and "navsim" in groups:
+        obj = np.asarray(record["polygon_object"])
+        if obj.size and (obj.min() < 0 or np.any(np.diff(obj) < 0)):
+            why = "must be >= 0 and non-decreasing (the rings of an object are adjacent)"
+            raise FieldShapeError(file, scene, "polygon_object", why)
     return record

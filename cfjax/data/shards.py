@@ -29,8 +29,9 @@ import zlib
 import numpy as np
 
 from cfjax.data.schema import (
-    FIELD_BY_NAME,
+    ALL_FIELDS,
     FIELDS,
+    GROUPS,
     SCHEMA_VERSION,
     SHARD_FORMAT,
     CorruptShardError,
@@ -41,6 +42,16 @@ from cfjax.data.schema import (
 )
 
 MAGIC = b"CFJXSHRD"
+
+
+def group_fields(groups=()) -> tuple:
+    """This module's `FIELDS`, then the fields of each group (`cfjax.data.schema.GROUPS`)."""
+    unknown = [g for g in groups if g not in GROUPS]
+    if unknown:
+        raise KeyError(f"unknown field groups {unknown}; this cfjax knows {sorted(GROUPS)}")
+    return tuple(FIELDS) + tuple(f for g in groups for f in GROUPS[g])
+
+
 _MAX_DIMS = 4
 _ROW = struct.Struct("<4qI")
 
@@ -51,7 +62,7 @@ def _encode(record: dict, names: list[str]) -> bytes:
         if name not in record:
             rows.append(_ROW.pack(-1, -1, -1, -1, 0))
             continue
-        arr = np.ascontiguousarray(record[name], dtype=FIELD_BY_NAME[name].np_dtype)
+        arr = np.ascontiguousarray(record[name], dtype=ALL_FIELDS[name].np_dtype)
         if arr.ndim > _MAX_DIMS:
             raise ValueError(f"field {name!r}: {arr.ndim} dims, at most {_MAX_DIMS}")
         data = arr.tobytes()
@@ -65,19 +76,23 @@ def _encode(record: dict, names: list[str]) -> bytes:
 
 
 def write_shard(
-    path: str, records: list[dict], meta: dict | None = None, validate: bool = True
-) -> None:
+    path: str, records: list[dict], meta: dict | None = None, validate: bool = True,
+    groups: tuple[str, ...] = (),
+) -> None:  # fmt: skip
     """Write records to `path` atomically (tmp + rename).
 
     validate: check every record against the schema first (the default; False exists to
     write deliberately bad files for tests of the reader).
+    groups: field groups (`cfjax.data.schema.GROUPS`) every record carries beside `FIELDS`;
+    listed in the header (a shard without groups has no "groups" entry, as before).
     """
-    names = [f.name for f in FIELDS]
+    all_fields = group_fields(groups)
+    names = [f.name for f in all_fields]
     if validate:
         for i, r in enumerate(records):
-            validate_record(r, path, int(r.get("scene_id", i)))
+            validate_record(r, path, int(r.get("scene_id", i)), groups)
     blobs = [_encode(r, names) for r in records]
-    fields = [{"name": f.name, "dtype": f.dtype, "ndim": len(f.shape)} for f in FIELDS]
+    fields = [{"name": f.name, "dtype": f.dtype, "ndim": len(f.shape)} for f in all_fields]
 
     def header_bytes(start: int) -> bytes:
         offsets = np.concatenate([[0], np.cumsum([len(b) for b in blobs])])[:-1] + start
@@ -92,6 +107,8 @@ def write_shard(
             "file_size": int(start + sum(len(b) for b in blobs)),
             "meta": meta or {},
         }
+        if groups:
+            header["groups"] = list(groups)
         return json.dumps(header, sort_keys=True).encode()
 
     # The header holds absolute offsets, which depend on its own length: iterate to a fixpoint.
@@ -132,20 +149,30 @@ class ShardReader:
         header = json.loads(head)
         if header.get("format") != SHARD_FORMAT:
             raise CorruptShardError(self.path, "-", "header", f"format {header.get('format')!r}")
+        groups = header.get("groups", [])
         if header.get("schema_version") != SCHEMA_VERSION:
+            again = ("repack it (python -m cfjax.data.navsim pack STAGING OUT)" if "navsim"
+                     in groups or "navsim" in (header.get("meta") or {}) else "regenerate the "
+                     "data set (python -m cfjax.world.generate --out DIR --overwrite ...) or "
+                     "convert it again")  # fmt: skip
             raise SchemaVersionError(
                 self.path,
                 "-",
                 "schema_version",
                 f"shard has schema v{header.get('schema_version')}, this cfjax reads "
-                f"v{SCHEMA_VERSION}; regenerate the data set (python -m cfjax.world.generate "
-                "--out DIR --overwrite ...) or convert it again",
+                f"v{SCHEMA_VERSION}; {again}",
             )
+        unknown = [g for g in groups if g not in GROUPS]
+        if unknown:
+            why = f"field groups {unknown} are unknown to this cfjax (it knows {sorted(GROUPS)})"
+            raise SchemaVersionError(self.path, "-", "groups", why)
         self.header = header
+        self.groups = tuple(groups)
         self.meta = header["meta"]
         self.fields = header["fields"]
+        self._required = {f.name for f in group_fields(self.groups)}
         present = {f["name"] for f in self.fields}
-        for f in FIELDS:
+        for f in group_fields(self.groups):
             if f.name not in present:
                 raise MissingFieldError(self.path, "all", f.name, "not in the shard's fields")
         self.scene_ids = list(header["scene_ids"])
@@ -198,7 +225,7 @@ class ShardReader:
             *dims, fcrc = _ROW.unpack_from(buf, 4 + k * _ROW.size)
             name = f["name"]
             if dims[0] == -1:
-                if name in FIELD_BY_NAME:
+                if name in self._required:
                     raise MissingFieldError(self.path, scene, name, "absent in this record")
                 continue
             shape = () if dims[0] == -2 else tuple(d for d in dims[: f["ndim"]])
@@ -211,5 +238,5 @@ class ShardReader:
                                         "(corrupted bytes)")  # fmt: skip
             out[name] = np.frombuffer(data, dtype).reshape(shape)
         if validate:
-            validate_record(out, self.path, scene)
+            validate_record(out, self.path, scene, self.groups)
         return out

@@ -1,0 +1,777 @@
+"""Pack NAVSIM staging files into a cfjax data set (no navsim needed).
+
+    python -m cfjax.data.navsim pack STAGING OUT [--split navtest] [--stats]
+
+STAGING is what `navsim_bridge/export.py` writes (its module docstring): `shard_*.npz`
+files, each with `tokens` (n,) and, for scene i, arrays `{i:05d}/<name>`: the log-side
+arrays (`LOG_REQUIRED`) and a metric cache in cfjax's metric-cache layout
+(`cfjax.navsim.metric_cache.REQUIRED`, global frame, float64), plus `manifest.json` and
+`failures.jsonl` of the export. OUT becomes a data set `cfjax.data.loader` reads:
+
+    OUT/manifest.json            schema version, split, token-list SHA-256, the staging
+                                 manifest, reach box, padding sizes and per-field statistics
+    OUT/<split>/shard_*.cfs      one record per scene: `cfjax.data.schema.FIELDS` plus the
+                                 `navsim` field group (token, timestamp_us, polygon_object,
+                                 reference_states)
+    OUT/failures.jsonl           one line per scene that was not packed (file, token, field)
+
+Every record is in the frame-3 rear-axle frame (x forward, y left): transforms are done in
+float64 from the global metric cache, then cast to float32. The model inputs: the BEV raster
+(`render_bev`: the world's channels, drawn from the cache's map rings, route and the log's
+history boxes), ego status, driving command, the expert's 8 poses and `expert_long` (the
+release's cubic spline over the 10 future poses, `cfjax.world.planner.long_target`). The PDM
+scene: every ring of every kept map object (holes and MultiPolygon parts are rings of their
+object, `polygon_object`), the route centreline with its original vertices, the tracks of
+the 51 occupancy maps, and PDM-Closed's 41 reference states (what navsim simulates as
+proposal 0; `reference` holds 8 of them for viewing and the model).
+
+Reductions are exact only: a map object or agent is dropped when it lies entirely outside
+the reach box |x|, |y| <= reach (default 150 m >= 30 m/s x 4 s + a car) in the ego frame, where
+no candidate inside the box can meet it; the reach is recorded in the manifest. Nothing is
+simplified or truncated: padding sizes are the maxima over the packed scenes (written with
+p99.9 to the manifest, `padding`), and a scene over a budget given with --max-* is a failure
+naming file, token and field. Synthetic-world semantics without a NAVSIM counterpart hold
+their "none" values (closed_exit -1, hazard False, twin_* -1, ...); there is no VLM state
+(L = 0), no caption and no lane centreline (they need maps / the VLM cache).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import ml_dtypes
+import numpy as np
+
+from cfjax.data.schema import SCHEMA_VERSION, DataError, encode_token, validate_record
+from cfjax.data.shards import write_shard
+from cfjax.metrics.scene import AGENT_TYPES, NUM_OBSERVATION_STEPS, MapLayer, ObjectType
+
+PACK_VERSION = 1
+SCENE_TYPE_NAVSIM = 5  # world scene types are 0 .. 4
+GROUPS = ("navsim",)
+DEFAULT_REACH = 150.0  # m
+DEFAULT_VLM_DIM = 64  # the synthetic world's default width, so world-trained planners fit
+
+# Log-side arrays of a staging scene (navsim_bridge/export.py::export_log): dtype kind and
+# shape, with symbols for per-scene sizes.
+LOG_REQUIRED: dict[str, tuple[str, tuple]] = {
+    "token": ("U", ()),
+    "log_name": ("U", ()),
+    "timestamp_us": ("i", ()),
+    "expert_poses": ("f", (8, 3)),
+    "future_poses": ("f", (10, 3)),
+    "history_poses": ("f", (4, 3)),
+    "ego_velocity": ("f", (4, 2)),
+    "ego_acceleration": ("f", (4, 2)),
+    "driving_command": ("i", (4, 4)),
+    "traffic_lights": ("i", ("T", 2)),
+    "history_box": ("f", (4, "H", 7)),
+    "history_present": ("b", (4, "H")),
+    "history_names": ("U", ("H",)),
+    "history_tokens": ("U", ("H",)),
+}
+# Metric-cache arrays the pack reads beyond `cfjax.navsim.metric_cache.REQUIRED`.
+EXTRA_REQUIRED: dict[str, tuple[str, tuple]] = {
+    "route_lane_ids": ("U", ("N",)),
+    "observation_tokens": ("U", ("A",)),
+}
+# OpenScene gt_names -> TrackedObjectType (history-only tracks have no metric-cache type).
+NAME_TYPES = {
+    "vehicle": ObjectType.VEHICLE, "pedestrian": ObjectType.PEDESTRIAN,
+    "bicycle": ObjectType.BICYCLE, "traffic_cone": ObjectType.TRAFFIC_CONE,
+    "barrier": ObjectType.BARRIER, "czone_sign": ObjectType.CZONE_SIGN,
+    "generic_object": ObjectType.GENERIC_OBJECT,
+}  # fmt: skip
+# Padding sizes and the per-scene count each is the maximum of.
+SIZE_FIELDS = {
+    "polygons": "polygon_num_vertices",  # rings
+    "vertices": "polygon_vertices",  # vertices of the longest ring
+    "centerline": "centerline",
+    "agents": "agent_type",
+}
+
+
+class PackError(DataError):
+    """A staging scene cannot be packed; names the staging file, the token and the field."""
+
+
+# --------------------------------------------------------------------------- staging input
+
+
+def _check_arrays(rec: dict, spec: dict, path: str, token: str, what: str) -> None:
+    sizes: dict[str, int] = {}
+    for name, (kind, shape) in spec.items():
+        if name not in rec:
+            raise PackError(path, token, name, f"absent ({what}; a partial export? re-export "
+                            "the scene)")  # fmt: skip
+        arr = rec[name]
+        ok = arr.dtype.kind == kind or (kind == "i" and arr.dtype.kind == "u")
+        ok = ok or (arr.size == 0 and arr.ndim == len(shape))  # empty: any dtype
+        if not ok or arr.ndim != len(shape):
+            raise PackError(path, token, name, f"dtype {arr.dtype} shape {arr.shape}, wanted "
+                            f"kind {kind!r} shape {shape}")  # fmt: skip
+        for n, s in zip(arr.shape, shape):
+            if (n != s) if isinstance(s, int) else (sizes.setdefault(s, n) != n):
+                raise PackError(path, token, name, f"shape {arr.shape}, wanted {shape} with "
+                                f"{sizes}")  # fmt: skip
+        if kind == "f" and not np.all(np.isfinite(arr)):
+            raise PackError(path, token, name, "non-finite values")
+
+
+def check_scene(rec: dict, path: str, token: str) -> dict:
+    """The arrays of one staging scene, checked (log side, metric cache, their agreement)."""
+    from cfjax.navsim.metric_cache import MetricCacheError, check_metric_cache
+
+    _check_arrays(rec, LOG_REQUIRED, path, token, "log stage")
+    if str(rec["token"]) != token:
+        why = f"the scene's arrays hold token {str(rec['token'])!r}, the shard lists {token!r}"
+        raise PackError(path, token, "token", why)
+    try:
+        check_metric_cache(rec, path, token)
+    except MetricCacheError as e:
+        raise PackError(e.file, e.scene, e.field, e.why + " (metric-cache stage; export with "
+                        "--metric-cache)") from None  # fmt: skip
+    _check_arrays(rec, EXTRA_REQUIRED, path, token, "metric-cache stage")
+    cmd = rec["driving_command"][3]
+    if sorted(cmd.tolist()) != [0, 0, 0, 1]:
+        why = f"frame 3's command {cmd.tolist()} is not one-hot (left, straight, right, unknown)"
+        raise PackError(path, token, "driving_command", why)
+    if "cache_time_us" in rec and int(rec["cache_time_us"]) != int(rec["timestamp_us"]):
+        raise PackError(path, token, "cache_time_us", f"metric cache at "
+                        f"{int(rec['cache_time_us'])} us, log frame 3 at "
+                        f"{int(rec['timestamp_us'])} us")  # fmt: skip
+    return rec
+
+
+def staging_files(staging: str | os.PathLike) -> list[str]:
+    files = sorted(glob.glob(os.path.join(str(staging), "shard_*.npz")))
+    if not files:
+        raise FileNotFoundError(f"{staging}: no staging shards (shard_*.npz); run "
+                                "navsim_bridge/export.py --out there first")  # fmt: skip
+    return files
+
+
+def staging_tokens(path: str) -> list[str]:
+    """The `tokens` of one staging shard (only that member is read)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "tokens" not in z.files:
+                raise PackError(path, "*", "tokens", "absent: not an export.py staging shard")
+            return [str(t) for t in z["tokens"]]
+    except PackError:
+        raise
+    except Exception as e:  # noqa: BLE001 - zipfile, OSError, ValueError: all mean unreadable
+        why = (f"not a readable npz ({type(e).__name__}: {e}); a partial copy or an "
+               "interrupted export? Re-export the shard")  # fmt: skip
+        raise PackError(path, "*", "-", why) from None
+
+
+def read_staging_shard(path: str) -> tuple[list[str], dict[str, dict], list[dict]]:
+    """(tokens, token -> raw arrays, failures) of one staging shard.
+
+    A shard that does not load raises PackError (field "-"); a scene whose arrays are
+    missing or extra gives a failure entry; arrays are not checked here (`check_scene`)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 - zipfile, OSError, ValueError: all mean unreadable
+        raise PackError(
+            path,
+            "*",
+            "-",
+            f"not a readable npz ({type(e).__name__}: {e}); a "
+            "partial copy or an interrupted export? Re-export the shard",
+        ) from None
+    if "tokens" not in arrays:
+        raise PackError(path, "*", "tokens", "absent: not an export.py staging shard")
+    tokens = [str(t) for t in arrays.pop("tokens")]
+    scenes: dict[str, dict] = {t: {} for t in tokens}
+    failures = []
+    for key, value in arrays.items():
+        if "/" not in key:
+            continue
+        idx, name = key.split("/", 1)
+        i = int(idx) if idx.isdigit() else -1
+        if not 0 <= i < len(tokens):
+            failures.append({"file": path, "token": "*", "field": key, "error": f"scene index "
+                             f"{idx} but the shard lists {len(tokens)} tokens"})  # fmt: skip
+            continue
+        scenes[tokens[i]][name] = value
+    return tokens, scenes, failures
+
+
+# --------------------------------------------------------------------------- frames
+
+
+def _wrap(a):
+    """(-pi, pi] as atan2(sin, cos), as `cfjax.kinematics.wrap_angle` and nuPlan do."""
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+def _to_local_xy(xy: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Global (..., 2) points -> the frame of `origin` (x, y, heading), float64."""
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    d = xy - origin[:2]
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+def _to_local_pose(pose: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    return np.concatenate([_to_local_xy(pose[..., :2], origin),
+                           _wrap(pose[..., 2:3] - origin[2])], -1)  # fmt: skip
+
+
+def _rotate_in(v: np.ndarray, heading: float) -> np.ndarray:
+    """Global vectors (..., 2) into a frame of heading `heading` (velocities)."""
+    c, s = np.cos(heading), np.sin(heading)
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
+
+
+def _box_outside(box: np.ndarray, reach: float) -> np.ndarray:
+    """(...) True where boxes (..., 5) lie entirely outside |x|, |y| <= reach (a box's
+    circumscribed square is tested: conservative, keeps every box that could reach in)."""
+    r = 0.5 * np.hypot(box[..., 3], box[..., 4])
+    return (np.abs(box[..., 0]) - r > reach) | (np.abs(box[..., 1]) - r > reach)
+
+
+# --------------------------------------------------------------------------- BEV
+
+
+def render_bev(cfg, rings, layers, objects, on_route, history_box, history_present,
+               agent_type) -> np.ndarray:  # fmt: skip
+    """Binary raster (C, H, W) uint8 with the world's channels (`cfjax.world.bev.CHANNELS`).
+
+    rings: (V_r, 2) ego-frame rings; layers / objects / on_route per ring. An object's
+    area is the even-odd union of its rings (holes stay empty, as shapely's `contains`).
+    Drivable: ROADBLOCK, INTERSECTION, CARPARK_AREA (NAVSIM's drivable layers); lane lines:
+    every edge of the LANE rings (nuPlan rings carry no boundary order, so the world's
+    end-cap rule does not apply); route: on-route LANE / LANE_CONNECTOR objects.
+    history_box (A, 4, 5), history_present (A, 4): boxes at -1.5, -1, -0.5, 0 s.
+    """
+    from cfjax.world import bev as B
+
+    pts = cfg.pixel_centres().reshape(-1, 2)
+    out = np.zeros((B.NUM_CHANNELS, cfg.size, cfg.size), bool)
+
+    def area(select) -> np.ndarray:
+        mask = np.zeros((cfg.size, cfg.size), bool)
+        for ob in sorted({int(o) for o, s in zip(objects, select) if s}):
+            inside = np.zeros_like(mask)
+            for ring, o in zip(rings, objects):
+                if o == ob:
+                    one = np.zeros_like(mask)
+                    B._fill(one, cfg, [ring])
+                    inside ^= one
+            mask |= inside
+        return mask
+
+    drivable = {int(MapLayer.ROADBLOCK), int(MapLayer.INTERSECTION), int(MapLayer.CARPARK_AREA)}
+    lanes = {int(MapLayer.LANE), int(MapLayer.LANE_CONNECTOR)}
+    out[0] = area([int(ly) in drivable for ly in layers])
+    _edges(out[1], cfg, [r for r, ly in zip(rings, layers) if int(ly) == int(MapLayer.LANE)])
+    out[2] = area([bool(r) and int(ly) in lanes for ly, r in zip(layers, on_route)])
+    moving = np.isin(agent_type, [int(t) for t in AGENT_TYPES])
+    flat = out.reshape(B.NUM_CHANNELS, -1)
+    pad = cfg.resolution / 2
+    for c, k in ((3, 3), (4, 2), (5, 1), (6, 0)):
+        flat[c] = B._boxes(pts, history_box[moving & history_present[:, k], k], pad)
+    flat[7] = B._boxes(pts, history_box[~moving & history_present[:, 3], 3], pad)
+    return out.astype(np.uint8)
+
+
+def _edges(mask: np.ndarray, cfg, rings: list[np.ndarray]) -> None:
+    """Set the pixels every edge of `rings` passes through (sampled at half a pixel)."""
+    if not rings:
+        return
+    a = np.concatenate(rings)
+    b = np.concatenate([np.roll(r, -1, axis=0) for r in rings])
+    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=-1) / (cfg.resolution / 2)), 1).astype(int)
+    idx = np.repeat(np.arange(len(a)), n)
+    u = (np.arange(idx.size) - np.repeat(np.cumsum(n) - n, n)) / n[idx]
+    p = a[idx] + u[:, None] * (b[idx] - a[idx])
+    i = np.floor(cfg.size - (p[:, 0] + cfg.behind) / cfg.resolution).astype(int)
+    j = np.floor(cfg.size / 2 - p[:, 1] / cfg.resolution).astype(int)
+    ok = (i >= 0) & (i < cfg.size) & (j >= 0) & (j < cfg.size)
+    mask[i[ok], j[ok]] = True
+
+
+# --------------------------------------------------------------------------- one record
+
+
+def build_record(rec: dict, path: str, token: str, scene_id: int, reach: float = DEFAULT_REACH,
+                 bev_cfg=None, vlm_dim: int = DEFAULT_VLM_DIM,
+                 render: bool = True) -> tuple[dict, dict]:  # fmt: skip
+    """(schema record with the navsim group, reduction counts) of one checked staging scene.
+
+    All geometry goes to the frame-3 rear-axle frame in float64 before the float32 cast.
+    render False leaves the BEV all zero (the statistics pass does not need it).
+    """
+    from cfjax.navsim.metric_cache import reference_poses_local
+    from cfjax.world.bev import NUM_CHANNELS, BevConfig
+    from cfjax.world.planner import long_target
+
+    bev_cfg = bev_cfg or BevConfig()
+    f32 = np.float32
+    ego = rec["ego_state"].astype(np.float64)
+    origin = ego[:3]
+
+    # Map: every ring, grouped per object; objects wholly outside the reach box dropped.
+    counts = rec["drivable_area_map_ring_num_vertices"].astype(np.int64)
+    ring_obj = rec["drivable_area_map_ring_object"].astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    verts = _to_local_xy(rec["drivable_area_map_ring_vertices"].astype(np.float64), origin)
+    rings = [verts[starts[i] : starts[i + 1]] for i in range(len(counts))]
+    n_obj = len(rec["drivable_area_map_map_types"])
+    lo = np.full((n_obj, 2), np.inf)
+    hi = np.full((n_obj, 2), -np.inf)
+    for r, o in zip(rings, ring_obj):
+        lo[o] = np.minimum(lo[o], r.min(0))
+        hi[o] = np.maximum(hi[o], r.max(0))
+    keep_obj = np.all(lo <= reach, -1) & np.all(hi >= -reach, -1)
+    if np.any(np.diff(ring_obj) < 0):
+        raise PackError(path, token, "drivable_area_map_ring_object", "rings of one object are "
+                        "not adjacent (export.py writes them object by object)")  # fmt: skip
+    new_id = np.cumsum(keep_obj) - 1
+    kept_rings = [i for i, o in enumerate(ring_obj) if keep_obj[o]]
+    ring_list = [rings[i] for i in kept_rings]
+    obj = new_id[ring_obj[kept_rings]].astype(np.int32)
+    layer_obj = rec["drivable_area_map_map_types"].astype(np.int64)
+    route_obj = rec["drivable_area_map_on_route"].astype(bool)
+    layers = layer_obj[ring_obj[kept_rings]]
+    on_route = route_obj[ring_obj[kept_rings]]
+    bad = sorted({int(v) for v in layers} - {int(m) for m in MapLayer})
+    if bad:
+        raise PackError(path, token, "drivable_area_map_map_types", f"layers {bad} are no "
+                        "SemanticMapLayer cfjax knows")  # fmt: skip
+
+    # Agents: the occupancy-map tracks, then tracks seen only in the history frames.
+    box_g = rec["observation_box"].astype(np.float64)
+    present = rec["observation_present"].astype(bool)
+    box = np.zeros_like(box_g)
+    box[..., :3] = _to_local_pose(box_g[..., :3], origin)
+    box[..., 3:] = box_g[..., 3:]
+    box[~present] = 0.0  # absent steps hold zeros, as the synthetic world writes
+    obs_tokens = [str(t) for t in rec["observation_tokens"]]
+    hist_tokens = [str(t) for t in rec["history_tokens"]]
+    hist = _history_boxes(rec)  # (H, 4, 5) in the frame-3 frame
+    hist_present = rec["history_present"].astype(bool).T  # (H, 4)
+    col = {t: i for i, t in enumerate(hist_tokens)}
+    known = set(obs_tokens)
+    extra = [t for t in hist_tokens if t not in known]
+    tokens_all = obs_tokens + extra
+    a = len(tokens_all)
+    agent_box = np.zeros((a, NUM_OBSERVATION_STEPS, 5))
+    agent_box[: len(obs_tokens)] = box
+    agent_present = np.zeros((a, NUM_OBSERVATION_STEPS), bool)
+    agent_present[: len(obs_tokens)] = present
+    agent_vel = np.zeros((a, NUM_OBSERVATION_STEPS, 2))
+    vel = _rotate_in(rec["unique_objects_velocity"].astype(np.float64), origin[2])
+    agent_vel[: len(obs_tokens)] = vel[:, None, :]
+    h_box = np.zeros((a, 4, 5))
+    h_present = np.zeros((a, 4), bool)
+    for k, t in enumerate(tokens_all):
+        if t in col:
+            h_box[k] = hist[col[t]]
+            h_present[k] = hist_present[col[t]]
+    h_box[~h_present] = 0.0
+    a_type = np.zeros(a, np.int64)
+    a_type[: len(obs_tokens)] = rec["unique_objects_type"]
+    dynamic = np.zeros(a, bool)
+    dynamic[: len(obs_tokens)] = rec["unique_objects_is_agent"]
+    names = [str(n) for n in rec["history_names"]]
+    for k, t in enumerate(extra):
+        name = names[col[t]]
+        if name not in NAME_TYPES:
+            raise PackError(path, token, "history_names", f"track {t}: class {name!r} is "
+                            f"none of {sorted(NAME_TYPES)}")  # fmt: skip
+        a_type[len(obs_tokens) + k] = int(NAME_TYPES[name])
+        dynamic[len(obs_tokens) + k] = NAME_TYPES[name] in AGENT_TYPES
+    far = np.where(agent_present, _box_outside(agent_box, reach), True).all(-1)
+    far &= np.where(h_present, _box_outside(h_box, reach), True).all(-1)
+    keep_a = ~far
+    order = np.argsort(tokens_all, kind="stable")  # agent_id: index among sorted track tokens
+    agent_id = np.empty(a, np.int64)
+    agent_id[order] = np.arange(a)
+
+    # Ego, targets, reference.
+    vel0, acc0 = rec["ego_velocity"][3].astype(np.float64), rec["ego_acceleration"][3]
+    cmd = rec["driving_command"][3].astype(np.float64)
+    ego_status = np.concatenate([np.zeros(3), vel0, acc0.astype(np.float64), cmd])
+    initial = ego.copy()
+    initial[:3] = 0.0  # columns 3.. are body-frame quantities: unchanged by the frame
+    ref_states = rec["trajectory_states"].astype(np.float64).copy()
+    ref_states[:, :3] = _to_local_pose(ref_states[:, :3], origin)
+    reference = reference_poses_local(ego, rec["trajectory_states"].astype(np.float64))
+    cl = rec["centerline_states_se2"].astype(np.float64)
+    centerline = _to_local_pose(cl, origin)
+    route = {str(t) for t in rec["route_lane_ids"]}
+    lights = [(str(int(i)), bool(r)) for i, r in rec["traffic_lights"]]
+    on_route_lights = [r for i, r in lights if i in route]
+    light = 2 if any(on_route_lights) else (1 if on_route_lights else 0)
+
+    kept_box = agent_box[keep_a]
+    kept_hbox = h_box[keep_a]
+    kept_hpresent = h_present[keep_a]
+    kept_type = a_type[keep_a]
+    if render:
+        bev = render_bev(bev_cfg, ring_list, layers, obj, on_route, kept_hbox, kept_hpresent,
+                         kept_type)  # fmt: skip
+    else:
+        bev = np.zeros((NUM_CHANNELS, bev_cfg.size, bev_cfg.size), np.uint8)
+    nb = math.ceil(bev_cfg.size**2 / 8)
+    packed = np.packbits(bev.reshape(bev.shape[0], -1), axis=-1)[:, :nb]
+    record = {
+        "scene_id": np.int64(scene_id),
+        "scene_type": np.int8(SCENE_TYPE_NAVSIM),
+        "command": np.int8(int(np.argmax(rec["driving_command"][3]))),
+        "attempts": np.int16(0),
+        "ego_status": ego_status.astype(f32),
+        "initial_state": initial.astype(f32),
+        "expert": rec["expert_poses"].astype(f32),
+        "expert_long": long_target(rec["future_poses"].astype(np.float64)).astype(f32),
+        "expert_blind": rec["expert_poses"].astype(f32),  # no semantic facts to switch off
+        "reference": reference.astype(f32),
+        "reference_candidates": reference[None].astype(f32),  # the 15 proposals are not cached
+        "bev": packed,
+        "polygon_vertices": (np.concatenate(ring_list) if ring_list else np.zeros((0, 2))).astype(
+            f32
+        ),  # fmt: skip
+        "polygon_num_vertices": np.array([len(r) for r in ring_list], np.int32),
+        "polygon_layer": layers.astype(np.int8),
+        "polygon_on_route": on_route.astype(bool),
+        "lane_points": np.zeros((0, 2), f32),  # lane baselines need the map API
+        "lane_num_points": np.zeros((0,), np.int32),
+        "centerline": centerline.astype(f32),
+        "agent_box": kept_box.astype(f32),
+        "agent_velocity": agent_vel[keep_a].astype(f32),
+        "agent_present": agent_present[keep_a],
+        "agent_history_box": kept_hbox.astype(f32),
+        "agent_history_present": kept_hpresent,
+        "agent_type": kept_type.astype(np.int8),
+        "agent_is_dynamic": dynamic[keep_a],
+        "agent_id": agent_id[keep_a].astype(np.int32),
+        "traffic_light": np.int8(light),
+        "closed_exit": np.int8(-1),
+        "route_exit": np.int8(-1),
+        "stop_distance": np.float32(-1),
+        "hazard": np.bool_(False),
+        "hazard_distance": np.float32(-1),
+        "construction": np.bool_(False),
+        "lead_braking": np.bool_(False),
+        "lane_change": np.int8(0),
+        "speed_limit": np.float32(0),  # needs the map API
+        "decision_distance": np.float32(-1),
+        "twin_id": np.int32(-1),
+        "twin_fact": np.int8(-1),
+        "twin_side": np.int8(-1),
+        "caption": np.zeros((0,), np.uint8),
+        "vlm_hidden": np.zeros((0, vlm_dim), ml_dtypes.bfloat16),
+        "token": encode_token(token),
+        "timestamp_us": np.int64(rec["timestamp_us"]),
+        "polygon_object": obj,
+        "reference_states": ref_states.astype(f32),
+    }
+    for name, value in record.items():
+        if np.asarray(value).dtype.kind == "f" and not np.all(np.isfinite(np.asarray(value))):
+            raise PackError(path, token, name, "non-finite after the ego-frame transform")
+    reduced = {
+        "objects": n_obj, "objects_dropped": int((~keep_obj).sum()),
+        "rings_dropped": len(rings) - len(kept_rings),
+        "agents": a, "agents_dropped": int(far.sum()),
+    }  # fmt: skip
+    return record, reduced
+
+
+def _history_boxes(rec: dict) -> np.ndarray:
+    """(H, 4, 5) history boxes (x, y, heading, length, width) in the frame-3 frame.
+
+    gt_boxes (x, y, z, length, width, height, yaw) are each in its own frame's ego frame;
+    history_poses (4, 3) are those frames' poses in the frame-3 frame."""
+    raw = rec["history_box"].astype(np.float64)  # (4, H, 7)
+    poses = rec["history_poses"].astype(np.float64)  # (4, 3)
+    out = np.zeros(raw.shape[:2] + (5,))
+    for k in range(4):
+        x0, y0, h0 = poses[k]
+        c, s = np.cos(h0), np.sin(h0)
+        x, y = raw[k, :, 0], raw[k, :, 1]
+        out[k, :, 0] = x0 + c * x - s * y
+        out[k, :, 1] = y0 + s * x + c * y
+        out[k, :, 2] = _wrap(raw[k, :, 6] + h0)
+        out[k, :, 3:] = raw[k, :, 3:5]
+    return out.transpose(1, 0, 2)
+
+
+def record_sizes(record: dict) -> dict[str, int]:
+    """The per-scene counts the padding sizes cover (`SIZE_FIELDS`)."""
+    n = record["polygon_num_vertices"]
+    return {
+        "polygons": int(n.size),
+        "vertices": int(n.max()) if n.size else 0,
+        "centerline": int(record["centerline"].shape[0]),
+        "agents": int(record["agent_type"].shape[0]),
+    }
+
+
+# --------------------------------------------------------------------------- the pack
+
+
+def _percentile(values: list[int], q: float) -> float:
+    return float(np.percentile(np.asarray(values, np.float64), q)) if values else 0.0
+
+
+def statistics(sizes: list[dict[str, int]]) -> dict[str, dict[str, float]]:
+    """Per size: max, p99.9, p99, mean over scenes (the padding is chosen from these)."""
+    out = {}
+    for key in SIZE_FIELDS:
+        v = [s[key] for s in sizes]
+        out[key] = {"max": int(max(v)) if v else 0, "p99.9": _percentile(v, 99.9),
+                    "p99": _percentile(v, 99), "mean": float(np.mean(v)) if v else 0.0}  # fmt: skip
+    return out
+
+
+def token_list_sha256(tokens: list[str]) -> str:
+    """SHA-256 of the sorted tokens joined by newlines (export.py's manifest value)."""
+    return hashlib.sha256("\n".join(sorted(tokens)).encode()).hexdigest()
+
+
+def _budgets(args) -> dict[str, int | None]:
+    return {"polygons": args.max_rings, "vertices": args.max_ring_vertices,
+            "centerline": args.max_centerline, "agents": args.max_agents}  # fmt: skip
+
+
+def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navtest",
+         stats_only: bool = False, reach: float = DEFAULT_REACH, shard_size: int = 256,
+         vlm_dim: int = DEFAULT_VLM_DIM, budgets: dict | None = None, overwrite: bool = False,
+         log=print) -> dict:  # fmt: skip
+    """Pack (module docstring); returns the manifest (stats_only: the statistics only).
+
+    Written into a temporary sibling folder and renamed to `out` at the end, so `out`
+    exists only complete. Raises FileExistsError if `out` exists and not overwrite."""
+    from cfjax.world.bev import CHANNELS, BevConfig
+
+    staging, out = str(staging), str(out)
+    budgets = {k: v for k, v in (budgets or {}).items() if v is not None}
+    if not stats_only and os.path.exists(out) and not overwrite:
+        raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
+    files = staging_files(staging)
+    source_manifest = None
+    src_path = os.path.join(staging, "manifest.json")
+    if os.path.exists(src_path):
+        with open(src_path) as fh:
+            source_manifest = json.load(fh)
+    start = time.time()
+    bev_cfg = BevConfig()
+    world = {"bev": {"size": bev_cfg.size, "resolution": bev_cfg.resolution,
+                     "behind": bev_cfg.behind}, "vlm_dim": int(vlm_dim)}  # fmt: skip
+    failures: list[dict] = []
+    # Pass 1: the tokens of every shard (an npz member read alone), for the scene ids.
+    shard_tokens: dict[str, list[str]] = {}
+    unreadable = []
+    for f in files:
+        try:
+            shard_tokens[f] = staging_tokens(f)
+        except PackError as e:
+            failures.append({"file": e.file, "token": e.scene, "field": e.field, "error": str(e)})
+            unreadable.append(f)
+    for t in (source_manifest or {}).get("failed_tokens", []):
+        failures.append({"file": os.path.join(staging, "failures.jsonl"), "token": t,
+                         "field": "-", "error": "failed in the export (see the staging "
+                         "failures.jsonl)"})  # fmt: skip
+    seen: dict[str, str] = {}
+    for f, tokens in shard_tokens.items():
+        for t in tokens:
+            if t in seen:
+                raise PackError(f, t, "tokens", f"token repeats one of {seen[t]}")
+            seen[t] = f
+    all_tokens = sorted(set(seen) | {x["token"] for x in failures if x["token"] != "*"})
+    scene_id = {t: i for i, t in enumerate(all_tokens)}
+    parent = os.path.dirname(os.path.abspath(out))
+    tmp = os.path.join(parent, f".{os.path.basename(out)}.tmp{os.getpid()}")
+    if not stats_only:
+        os.makedirs(parent, exist_ok=True)
+        if os.path.exists(tmp):
+            shutil.rmtree(tmp)
+        os.makedirs(os.path.join(tmp, split))
+    meta = {"world": world, "split": split, "bev_channels": list(CHANNELS),
+            "navsim": {"pack_version": PACK_VERSION, "reach_m": float(reach)}}  # fmt: skip
+    files_out: dict[str, int] = {}
+    buffer: list[dict] = []
+
+    def flush() -> None:
+        # Shards are written as they fill, so memory holds one shard of records at a time.
+        if buffer:
+            name = f"shard_{len(files_out):05d}.cfs"
+            write_shard(os.path.join(tmp, split, name), buffer, meta, groups=GROUPS)
+            files_out[name] = len(buffer)
+            buffer.clear()
+
+    # Pass 2: shard by shard (in the order of their first token), scenes in token order.
+    sizes, reduced, packed_tokens = [], [], []
+    for f in sorted(shard_tokens, key=lambda f: min(shard_tokens[f], default="")):
+        try:
+            tokens, raw, bad = read_staging_shard(f)
+        except PackError as e:
+            for t in shard_tokens[f]:
+                failures.append({"file": e.file, "token": t, "field": e.field, "error": str(e)})
+            continue
+        failures.extend(bad)
+        for token in sorted(tokens):
+            try:
+                rec = check_scene(raw[token], f, token)
+                rec, red = build_record(rec, f, token, scene_id[token], reach, bev_cfg, vlm_dim,
+                                        render=not stats_only)  # fmt: skip
+                size = record_sizes(rec)
+                for key, cap in budgets.items():
+                    if size[key] > cap:
+                        why = (f"{size[key]} {key} exceed the budget {cap} (--max-*: raise "
+                               "it; nothing is truncated)")  # fmt: skip
+                        raise PackError(f, token, SIZE_FIELDS[key], why)
+                validate_record(rec, f, token, GROUPS)
+            except DataError as e:
+                failures.append({"file": e.file, "token": str(e.scene), "field": e.field,
+                                 "error": str(e)})  # fmt: skip
+                continue
+            sizes.append(size)
+            reduced.append(red)
+            packed_tokens.append(token)
+            if not stats_only:
+                buffer.append(rec)
+                if len(buffer) == shard_size:
+                    flush()
+    if not stats_only:
+        flush()
+    stats = statistics(sizes)
+    # Tokens of unreadable staging files are unknown; the export manifest still counts them.
+    listed = {x.get("shard"): x.get("tokens", 0) for x in (source_manifest or {}).get("shards", [])}
+    lost = sum(int(listed.get(os.path.basename(f), 0)) for f in unreadable)
+    n = len(all_tokens) + lost
+    failed = sorted({x["token"] for x in failures} - {"*"})
+    if stats_only:
+        log(json.dumps(stats, indent=1))
+        log(f"statistics of {split}: N = {n}, {len(sizes)} scenes readable, {len(failed)} "
+            f"failed ({time.time() - start:.1f} s)")  # fmt: skip
+        return {"statistics": stats, "failures": failures}
+    pad = {k: max(stats[k]["max"], 2 if k == "centerline" else 1) for k in SIZE_FIELDS}
+    navsim = {
+        "pack_version": PACK_VERSION, "reach_m": float(reach), "groups": list(GROUPS),
+        "source": source_manifest, "staging_files": [os.path.basename(f) for f in files],
+        "reductions": {k: int(sum(r[k] for r in reduced)) for k in
+                       ("objects", "objects_dropped", "rings_dropped", "agents",
+                        "agents_dropped")},
+        "statistics": stats, "padding": pad, "budgets": budgets,
+        "tokens_sha256": token_list_sha256(all_tokens),
+        "packed_tokens_sha256": token_list_sha256(packed_tokens),
+        "num_tokens": n, "num_packed": len(packed_tokens), "failed_tokens": failed,
+        "tokens_in_unreadable_files": lost,
+        "unreadable_staging_files": [os.path.basename(f) for f in unreadable],
+    }  # fmt: skip
+    with open(os.path.join(tmp, "failures.jsonl"), "w") as fh:
+        for x in failures:
+            fh.write(json.dumps(x, sort_keys=True) + "\n")
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "generator": "cfjax.data.navsim",
+        "world": world,
+        "bev_channels": list(CHANNELS),
+        "splits": {split: {"scenes": len(packed_tokens), "shards": len(files_out),
+                           "files": files_out}},
+        "navsim": navsim,
+    }  # fmt: skip
+    with open(os.path.join(tmp, "manifest.json"), "w") as fh:
+        json.dump(manifest, fh, indent=1, sort_keys=True)
+    if os.path.exists(out):
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    whole = (f", {len(unreadable)} unreadable staging files ({lost} tokens by the export "
+             "manifest)") if unreadable else ""  # fmt: skip
+    log(f"pack {split}: N = {n} tokens, {len(packed_tokens)} packed, {len(failed)} failed{whole} "
+        f"({time.time() - start:.1f} s) -> {out}")  # fmt: skip
+    for x in failures[:20]:
+        log(f"  failed: {x['error']}")
+    if len(failures) > 20:
+        log(f"  ... and {len(failures) - 20} more in {os.path.join(out, 'failures.jsonl')}")
+    return manifest
+
+
+def read_packed_manifest(root: str | os.PathLike) -> dict:
+    """The manifest of a packed NAVSIM set, checked: a cfjax data set of this schema
+    (`cfjax.data.loader.read_manifest`) written by this pack version."""
+    from cfjax.data.loader import read_manifest
+    from cfjax.data.schema import SchemaVersionError
+
+    root = str(root)
+    manifest = read_manifest(root)
+    nav = manifest.get("navsim")
+    path = os.path.join(root, "manifest.json")
+    if not isinstance(nav, dict):
+        raise DataError(path, "-", "navsim", "absent: not a packed NAVSIM set (python -m "
+                        "cfjax.data.navsim pack STAGING OUT)")  # fmt: skip
+    if nav.get("pack_version") != PACK_VERSION:
+        raise SchemaVersionError(
+            path,
+            "-",
+            "navsim.pack_version",
+            f"packed by version "
+            f"{nav.get('pack_version')}, this cfjax reads {PACK_VERSION}; "
+            "repack it (python -m cfjax.data.navsim pack STAGING OUT)",
+        )
+    return manifest
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m cfjax.data.navsim",
+                                description=__doc__.split("\n")[0])  # fmt: skip
+    sub = p.add_subparsers(dest="command", required=True)
+    q = sub.add_parser("pack", help="staging npz -> cfjax data set")
+    q.add_argument("staging", type=Path, help="export.py's --out folder")
+    q.add_argument("out", type=Path, help="data set folder to write")
+    q.add_argument("--split", default="navtest", help="split name (the folder under OUT)")
+    q.add_argument("--stats", action="store_true", help="statistics pass only: print the "
+                   "per-scene size statistics, write nothing")  # fmt: skip
+    q.add_argument(
+        "--reach",
+        type=float,
+        default=DEFAULT_REACH,
+        help="half side [m] of the "
+        "ego-frame box outside which whole map objects / agents are dropped",
+    )
+    q.add_argument("--shard-size", type=int, default=256)
+    q.add_argument("--vlm-dim", type=int, default=DEFAULT_VLM_DIM, help="VLM width recorded "
+                   "(no VLM states are packed; a planner's width must match)")  # fmt: skip
+    for name, what in (
+        ("rings", "rings"),
+        ("ring-vertices", "vertices of one ring"),
+        ("centerline", "centreline points"),
+        ("agents", "agents"),
+    ):
+        q.add_argument(
+            f"--max-{name}",
+            type=int,
+            default=None,
+            help=f"budget of {what} per "
+            "scene: a scene over it fails (default: none, the padding grows)",
+        )
+    q.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+    args = p.parse_args(argv)
+    try:
+        result = pack(args.staging, args.out, args.split, args.stats, args.reach,
+                      args.shard_size, args.vlm_dim, _budgets(args), args.overwrite)  # fmt: skip
+    except (FileNotFoundError, FileExistsError, DataError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if "navsim" in result:
+        nav = result["navsim"]
+        return 1 if nav["failed_tokens"] or nav["unreadable_staging_files"] else 0
+    return 1 if result["failures"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
