@@ -53,6 +53,9 @@ class Args:
     cases: tuple[str, ...] = ("world_8x64", "world_64x64", "navsim_8x64")
     repeats: int = 3
     baseline: str = "HEAD"  # git revision of cfjax/metrics/pdm.py to time beside; "" for none
+    # A copy of the whole cfjax/metrics folder to time beside instead (`cp -r cfjax/metrics
+    # DIR` before a change): pdm.py alone imports today's areas / collisions.
+    baseline_dir: str = ""
     oracle_candidates: int = 200
     seed: int = 0
     out: str = "benchmarks/results/pdm_score.json"
@@ -144,22 +147,50 @@ def load_baseline(revision: str):
     return module
 
 
-def time_score(score_fn, scene, cands, repeats: int) -> dict:
-    t0, c0 = time.perf_counter(), time.process_time()
-    compiled = jax.jit(score_fn).lower(scene, cands).compile()
-    compile_s, compile_cpu = time.perf_counter() - t0, time.process_time() - c0
-    run = median_time(lambda: compiled(scene, cands), warmup=1, repeats=repeats)
-    result = compiled(scene, cands)
+def load_baseline_dir(folder: str):
+    """`pdm` of a copy of cfjax/metrics (its `cfjax.metrics` imports pointed at the copy),
+    loaded as the package `pdm_baseline_metrics`."""
+    root = pathlib.Path(tempfile.mkdtemp())
+    package = root / "pdm_baseline_metrics"
+    package.mkdir()
+    for src in pathlib.Path(folder).glob("*.py"):
+        text = src.read_text().replace("cfjax.metrics", "pdm_baseline_metrics")
+        (package / src.name).write_text(text)
+    sys.path.insert(0, str(root))
+    return importlib.import_module("pdm_baseline_metrics.pdm")
+
+
+def time_scores(score_fns: dict, scene, cands, repeats: int) -> dict:
+    """Compile each (lower + compile, in the given order), then one warm-up call each and
+    `repeats` timed rounds that call them in turn (alternating, so that a change of load
+    hits all alike); per function the median of its calls."""
+    compiled, out = {}, {}
+    for name, fn in score_fns.items():
+        t0, c0 = time.perf_counter(), time.process_time()
+        compiled[name] = jax.jit(fn).lower(scene, cands).compile()
+        out[name] = {"compile_s": time.perf_counter() - t0,
+                     "compile_cpu_s": time.process_time() - c0}  # fmt: skip
+    times = {name: [] for name in compiled}
+    for name, fn in compiled.items():
+        jax.block_until_ready(fn(scene, cands))  # warm-up
+    for _ in range(repeats):
+        for name, fn in compiled.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn(scene, cands))
+            times[name].append(time.perf_counter() - t)
     n = cands.shape[0] * cands.shape[1]
-    return {
-        "compile_s": compile_s,
-        "compile_cpu_s": compile_cpu,
-        **run,
-        "candidates_per_s": n / run["median_s"],
-        "us_per_candidate": 1e6 * run["median_s"] / n,
-        "mean_pdms": float(jnp.mean(result.pdms)),
-        "pdms": np.asarray(result.pdms),
-    }
+    for name, fn in compiled.items():
+        result = fn(scene, cands)
+        median = float(np.median(times[name]))
+        out[name].update({
+            "median_s": median, "min_s": min(times[name]), "max_s": max(times[name]),
+            "repeats": repeats, "candidates_per_s": n / median,
+            "us_per_candidate": 1e6 * median / n, "mean_pdms": float(jnp.mean(result.pdms)),
+            "pdms": np.asarray(result.pdms),
+            "fields": {f.name: np.asarray(getattr(result, f.name))
+                       for f in dataclasses.fields(result)},
+        })  # fmt: skip
+    return out
 
 
 def area_floor(scene, cands) -> dict:
@@ -177,6 +208,20 @@ def area_floor(scene, cands) -> dict:
     edges_per_ring = np.asarray(scene.polygon_vertex_mask.sum(-1))  # (B, P)
     near_edges = np.einsum("bwp,bp->bw", np.asarray(near, np.float64), edges_per_ring)
     tests = float(near_edges.sum() * points.shape[-3] * 6)  # windows x S steps x 6 points
+    # Tighter: of those rings, only the edges whose y range meets the window's and whose
+    # highest x reaches its lowest x (less the 1 cm margin): what an exact edge-level cull of
+    # the +x ray must test (the chunk cull tests whole chunks of 32 of them).
+    e = A._polygon_tables(scene)["edges"][:, :-1]  # (B, P, 9, V), padding y_lo = inf
+    e = {k: np.asarray(e[:, :, i]) for i, k in enumerate(A._EDGE_KEYS)}
+    lo_, hi_ = np.asarray(lo).reshape(b, n * 4, 2), np.asarray(hi).reshape(b, n * 4, 2)
+    near_np = np.asarray(near)
+    edge_tests = 0.0
+    for i in range(b):
+        keep = (e["y_lo"][i][None] <= hi_[i, :, None, None, 1])
+        keep &= e["y_hi"][i][None] >= lo_[i, :, None, None, 1]
+        keep &= e["x_hi"][i][None] >= lo_[i, :, None, None, 0] - A._EDGE_MARGIN
+        edge_tests += float((keep & near_np[i][..., None]).sum())
+    edge_tests *= points.shape[-3] * 6
     # Element rate: 4096 windows x 66 points x 32 edges through the packed test.
     rng = np.random.default_rng(0)
     e = {k: jnp.asarray(rng.normal(size=(4096, 1, 32)), jnp.float32) for k in A._EDGE_KEYS}
@@ -186,7 +231,8 @@ def area_floor(scene, cands) -> dict:
     t = median_time(lambda: fn(pts, {k: v[:, 0] for k, v in e.items()}, slot[:, 0]), repeats=5)
     ns = 1e9 * t["median_s"] / (4096 * 66 * 32)
     return {"point_edge_tests": tests, "ns_per_point_edge": ns,
-            "floor_s": tests * ns * 1e-9, "candidates": b * (n - 1)}  # fmt: skip
+            "floor_s": tests * ns * 1e-9, "point_edge_tests_edge_cull": edge_tests,
+            "floor_edge_cull_s": edge_tests * ns * 1e-9, "candidates": b * (n - 1)}  # fmt: skip
 
 
 def time_oracle(args: Args) -> dict:
@@ -212,7 +258,12 @@ def main(args: Args) -> dict:
 
     result: dict = {"load_average_before": list(os.getloadavg())}
     result["matmul_before"] = matmul_reference()
-    baseline = load_baseline(args.baseline) if args.baseline else None
+    if args.baseline_dir:
+        baseline = load_baseline_dir(args.baseline_dir)
+        result["baseline"] = f"copy of cfjax/metrics in {args.baseline_dir}"
+    else:
+        baseline = load_baseline(args.baseline) if args.baseline else None
+        result["baseline"] = f"cfjax/metrics/pdm.py at {args.baseline}" if baseline else None
     rows = []
     for case in args.cases:
         kind, size = case.split("_")
@@ -223,22 +274,31 @@ def main(args: Args) -> dict:
                "vertices": scene.polygon_vertices.shape[-2],
                "agents": scene.agent_type.shape[-1],
                "centreline": scene.centerline.shape[-2]}  # fmt: skip
-        row["current"] = time_score(pdm_score, scene, cands, args.repeats)
+        fns = {"current": pdm_score}
         if baseline is not None:
-            row["baseline"] = time_score(baseline.pdm_score, scene, cands, args.repeats)
+            fns["baseline"] = baseline.pdm_score
+        row.update(time_scores(fns, scene, cands, args.repeats))
+        if baseline is not None:
             row["baseline_pdms_equal"] = bool(
                 np.array_equal(row["current"]["pdms"], row["baseline"]["pdms"])
             )
+            # Every output field, bit for bit (NaN nowhere expected; inf times compare equal).
+            row["baseline_fields_equal"] = {
+                name: bool(np.array_equal(value, row["baseline"]["fields"][name]))
+                for name, value in row["current"]["fields"].items()
+            }
         for key in ("current", "baseline"):
             if key in row:
                 row[key].pop("pdms")
+                row[key].pop("fields")
         row["area_floor"] = area_floor(scene, cands)
         rows.append(row)
         write_json("pdm_score", {**result, "cases": rows, "partial": True}, args.out)
         print(f"{case}: current {row['current']['candidates_per_s']:,.0f} cand/s "
               f"(compile {row['current']['compile_s']:.1f} s)"
               + (f", baseline {row['baseline']['candidates_per_s']:,.0f} cand/s "
-                 f"(compile {row['baseline']['compile_s']:.1f} s)" if baseline else ""),
+                 f"(compile {row['baseline']['compile_s']:.1f} s), all fields equal "
+                 f"{all(row['baseline_fields_equal'].values())}" if baseline else ""),
               flush=True)  # fmt: skip
     result["cases"] = rows
     if args.oracle_candidates:
@@ -246,17 +306,19 @@ def main(args: Args) -> dict:
     result["matmul_after"] = matmul_reference()
     result["load_average_after"] = list(os.getloadavg())
     print(f"\n{'case':>12} {'code':>9} {'compile s':>10} {'run s':>8} {'cand/s':>9} "
-          f"{'us/cand':>8} {'floor us/cand':>14} {'x floor':>8}")  # fmt: skip
+          f"{'us/cand':>8} {'floor us/cand':>14} {'x floor':>8} {'edge floor':>11} {'x':>6}")  # fmt: skip
     for r in rows:
         floor = r["area_floor"]
         floor_us = 1e6 * floor["floor_s"] / floor["candidates"]
+        edge_us = 1e6 * floor["floor_edge_cull_s"] / floor["candidates"]
         for key in ("current", "baseline"):
             if key not in r:
                 continue
             c = r[key]
             print(f"{r['case']:>12} {key:>9} {c['compile_s']:>10.1f} {c['median_s']:>8.3f} "
                   f"{c['candidates_per_s']:>9,.0f} {c['us_per_candidate']:>8.1f} "
-                  f"{floor_us:>14.2f} {c['us_per_candidate'] / floor_us:>8.0f}")  # fmt: skip
+                  f"{floor_us:>14.2f} {c['us_per_candidate'] / floor_us:>8.0f} "
+                  f"{edge_us:>11.2f} {c['us_per_candidate'] / edge_us:>6.0f}")  # fmt: skip
     print(
         f"matmul 2048^3 f32: {result['matmul_before']['gflops']:.0f} -> "
         f"{result['matmul_after']['gflops']:.0f} GFLOP/s; load average "

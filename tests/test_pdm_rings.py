@@ -156,6 +156,46 @@ def test_culling_tiers_equal_testing_every_ring_on_objects_with_holes():
         np.testing.assert_array_equal(np.asarray(c)[~overflow], w[~overflow])
 
 
+def _densify(ring, per_side):
+    """The ring with each side cut into `per_side` edges (same polygon, more vertices)."""
+    ring = np.asarray(ring, np.float64)
+    nxt = np.roll(ring, -1, axis=0)
+    f = np.arange(per_side)[:, None] / per_side
+    return np.concatenate([a + f * (b - a) for a, b in zip(ring, nxt)])
+
+
+def test_chunk_cull_of_long_rings_equals_testing_every_ring():
+    # Rings of 4 x 19 = 76 edges (3 chunks of 32): the first tier tests only the chunks that
+    # can meet a crossing ray (`areas._pick_chunks`); over its budget, windows are redone
+    # by the next tiers. Every setting gives the flags of testing every ring.
+    rng = np.random.default_rng(4)
+    scenes, all_states = [], []
+    for _ in range(2):
+        rings, layers, objects, route, paths = _ring_world(rng)
+        scenes.append(
+            PDMScene.from_polygons(
+                [_densify(r, 19) for r in rings], layers, _LINE, on_route=route,
+                objects=objects, num_polygons=40, num_vertices=80,
+            )  # fmt: skip
+        )
+        s = np.zeros(paths.shape[:2] + (11,), np.float32)
+        s[..., :3] = paths
+        all_states.append(s)
+    scenes, states = stack_scenes(scenes), jnp.asarray(np.stack(all_states))
+    per = jax.vmap(jax.vmap(ego_areas, in_axes=(None, 0)))
+    want = [np.asarray(a) for a in jax.jit(per)(scenes, states)]
+    assert want[1].any() and not want[1].all()
+    batch = jax.jit(ego_areas_batch, static_argnums=2)
+    for settings in (
+        dict(),  # the defaults
+        dict(polygons_per_window=4, chunks_per_window=3, second_chance_fraction=1.0),
+        dict(polygons_per_window=4, chunks_per_window=2, second_chance_polygons=3),
+    ):
+        got = batch(scenes, states, PDMConfig(**settings))
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(np.asarray(g), w, err_msg=str(settings))
+
+
 def test_rings_of_one_object_must_agree():
     with pytest.raises(ValueError, match="polygon_layer: the rings of object 3"):
         PDMScene.from_polygons(

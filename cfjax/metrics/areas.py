@@ -14,7 +14,9 @@ them, which covers holes and MultiPolygon parts alike.
 
 `ego_areas` tests every ring; `ego_areas_batch` (the one `pdm_score` uses) gives the same
 flags through culling tiers that test only the rings that can hold a point of a window of
-steps, with exact fallbacks behind `lax.cond`.
+steps, with exact fallbacks behind `lax.cond`. Rings of more than 32 edges (NAVSIM's) are
+cut into chunks of 32 edges, and the first tier tests only the chunks that can meet a
+window point's crossing ray (`_pick_chunks`).
 """
 
 from __future__ import annotations
@@ -116,6 +118,7 @@ class _Budget:
 
     polygons: int
     edges: int | None
+    chunks: int | None = None  # edge chunks after the chunk cull (`_pick_chunks`); None: off
 
 
 def _window_boxes(
@@ -178,6 +181,8 @@ def _window_areas(
     points: Float[Array, "S 6 2"],
     lo: Float[Array, "2"],
     hi: Float[Array, "2"],
+    n_kept: Int[Array, ""] | None = None,
+    *,
     budget: _Budget,
 ):
     """`ego_areas` flags of one window of S steps of scene b, testing only what can matter.
@@ -193,15 +198,22 @@ def _window_areas(
     200 m). An edge a point lies on meets the window's box, so it is kept either way. Every
     other edge contributes no crossing and no boundary hit, so the flags are `ego_areas`'
     whenever nothing overflows.
+    With `budget.chunks`, `rows` are the window's edge chunks (`_pick_chunks`), `slot` the
+    slot of each chunk's object and `n_kept` the number of chunks that matter.
     Returns ((multiple_lanes, non_drivable, oncoming, in_intersection) each (S,), overflow):
-    overflow = the window met more rings or edges than the budget.
+    overflow = the window met more rings, edges or chunks than the budget.
     """
     # Why no masking of unused slots here: a `where` on the edge terms makes XLA fuse it into
     # the (point, edge) loop, which then runs 10x slower; the tables end in an empty ring.
     e = {key: rows[:, i] for i, key in enumerate(_EDGE_KEYS)}  # (M, V) each
     overflow = n_near > budget.polygons
+    if n_kept is not None:
+        overflow = overflow | (n_kept > rows.shape[0])
     n_vert = rows.shape[-1]
-    ring_slot = jnp.arange(budget.polygons) if slot is None else slot
+    if budget.chunks is not None:  # rows are edge chunks, `slot` their objects' slots
+        ring_slot = slot
+    else:
+        ring_slot = jnp.arange(budget.polygons) if slot is None else slot
     edge_slot = jnp.broadcast_to(ring_slot[:, None], e["ax"].shape).reshape(-1)
     edges = {k: v.reshape(-1) for k, v in e.items()}
     if budget.edges is not None:
@@ -230,6 +242,74 @@ def _window_areas(
 
 _EDGE_KEYS = ("ax", "ay", "dx", "dy", "x_lo", "x_hi", "y_lo", "y_hi", "up")
 _EDGE_MARGIN = 1e-2  # m, see `_window_areas`
+_CHUNK_EDGES = 32  # edges per chunk of the chunk cull (`_pick_chunks`)
+
+
+def _chunk_tables(tables: dict[str, Array]) -> dict[str, Array]:
+    """The edge table cut into chunks of `_CHUNK_EDGES` edges: "chunks" (B, (P + 1) C, 9,
+    32), chunk c of ring r at row r C + c (the ring's padding edges, y_lo = inf, fill the
+    last chunk), and "chunk_box" (B, P + 1, 3, C): per chunk the lowest y_lo, the highest
+    y_hi and the highest x_hi of its real edges (inf, -inf, -inf if it has none)."""
+    edges = tables["edges"]  # (B, P + 1, 9, V)
+    bsz, n_rings, n_keys, n_vert = edges.shape
+    n_chunks = -(-n_vert // _CHUNK_EDGES)
+    pad = n_chunks * _CHUNK_EDGES - n_vert
+    fill = jnp.zeros((n_keys,), edges.dtype).at[_EDGE_KEYS.index("y_lo")].set(jnp.inf)
+    fill = jnp.broadcast_to(fill[None, None, :, None], (bsz, n_rings, n_keys, pad))
+    edges = jnp.concatenate([edges, fill], axis=-1)
+    chunks = edges.reshape(bsz, n_rings, n_keys, n_chunks, _CHUNK_EDGES)
+    chunks = jnp.moveaxis(chunks, 3, 2)  # (B, P + 1, C, 9, 32)
+    y_lo = chunks[..., _EDGE_KEYS.index("y_lo"), :]
+    real = y_lo < jnp.inf
+    box = jnp.stack(
+        [
+            jnp.min(y_lo, axis=-1),
+            jnp.max(jnp.where(real, chunks[..., _EDGE_KEYS.index("y_hi"), :], -jnp.inf), -1),
+            jnp.max(jnp.where(real, chunks[..., _EDGE_KEYS.index("x_hi"), :], -jnp.inf), -1),
+        ],
+        axis=-2,
+    )  # (B, P + 1, 3, C)
+    return {
+        **tables,
+        "chunks": chunks.reshape(bsz, n_rings * n_chunks, n_keys, _CHUNK_EDGES),
+        "chunk_box": box,
+    }
+
+
+def _pick_chunks(tables, b, near, lo, hi, budget: _Budget):
+    """`_pick_polygons` for the chunk cull: of the first `budget.polygons` near rings of each
+    window, the first `budget.chunks` edge chunks that can meet a crossing ray of a window
+    point or hold one: a chunk's y range meets the window's and its highest x reaches the
+    window's lowest x less `_EDGE_MARGIN` (the +x ray's side, see `_window_areas`). Every
+    other chunk's edges contribute no crossing and no boundary hit to any point of the
+    window, exactly: the parity over a ring is the XOR over its chunks.
+    Returns the chunk rows (W, k, 9, 32), layer and on_route of the ring slots (W, m), the
+    slot of each chunk's object (W, k), and the count (W,) of near rings and of kept chunks.
+    """
+    m, k = budget.polygons, budget.chunks
+    pick, n_near = _first_true(near, m)  # (W, m), unused: the empty ring P
+    n_rings = tables["layer"].shape[-1]
+    box = tables["chunk_box"][b[:, None], pick]  # (W, m, 3, C)
+    n_chunks = box.shape[-1]
+    lo_, hi_ = lo[:, None, None, :], hi[:, None, None, :]
+    keep = (box[..., 0, :] <= hi_[..., 1]) & (box[..., 1, :] >= lo_[..., 1])
+    keep = keep & (box[..., 2, :] >= lo_[..., 0] - _EDGE_MARGIN)  # (W, m, C)
+    k = min(k, m * n_chunks)
+    chunk, n_kept = _first_true(keep.reshape(keep.shape[0], m * n_chunks), k)  # unused: m C
+    ring = chunk // n_chunks  # (W, k), m where unused
+    ring_ext = jnp.concatenate([pick, jnp.full_like(pick[:, :1], n_rings - 1)], axis=-1)
+    row = jnp.take_along_axis(ring_ext, ring, axis=-1) * n_chunks + chunk % n_chunks
+    rows = lax.optimization_barrier(tables["chunks"][b[:, None], row])  # (W, k, 9, 32)
+    layer, on_route = tables["layer"][b[:, None], pick], tables["on_route"][b[:, None], pick]
+    if "object" in tables:
+        obj = tables["object"][b[:, None], pick]  # (W, m)
+        slot = jnp.argmax(obj[:, :, None] == obj[:, None, :], axis=-1).astype(jnp.int32)
+        layer = jnp.where(slot == jnp.arange(m)[None], layer, -1)
+    else:
+        slot = jnp.broadcast_to(jnp.arange(m, dtype=jnp.int32)[None], pick.shape)
+    slot_ext = jnp.concatenate([slot, jnp.zeros_like(slot[:, :1])], axis=-1)
+    chunk_slot = jnp.take_along_axis(slot_ext, ring, axis=-1)  # (W, k)
+    return rows, layer, on_route, chunk_slot, n_near, n_kept
 
 
 def _polygon_tables(scene: PDMScene) -> dict[str, Array]:
@@ -324,7 +404,9 @@ def per_proposal(fn):
 def ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config: PDMConfig):
     """`ego_areas` for every proposal of every scene through exact tiers.
 
-    Tier 1 tests every window with the small budget; the windows that overflow it are
+    Tier 1 tests every window with the small budget (with rings of more than 32 edges:
+    only the `chunks_per_window` edge chunks of its rings that can matter, `_pick_chunks`;
+    more chunks overflow too); the windows that overflow it are
     redone with the second-chance budget, compacted, `second_chance_fraction` of the
     windows per pass of a loop (one pass in the common case). Only if some window overflows
     that too does a lax.cond test every ring: the result never depends on the settings, only
@@ -356,16 +438,31 @@ def ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config:
 
     tables = _polygon_tables(scenes)
 
+    n_vert = scenes.polygon_vertices.shape[-2]
+    chunked = (
+        config.chunks_per_window is not None
+        and config.edges_per_window is None
+        and n_vert > _CHUNK_EDGES
+    )
+    if chunked:
+        tables = _chunk_tables(tables)
+
     def run(budget, index=None):
         b, near, points, lo, hi = flat if index is None else (x[index] for x in flat)
+        fn = functools.partial(_window_areas, budget=budget)
+        if budget.chunks is not None:
+            *picked, n_kept = _pick_chunks(tables, b, near, lo, hi, budget)
+            return jax.vmap(fn)(*picked, points, lo, hi, n_kept)
         picked = _pick_polygons(tables, b, near, budget.polygons)  # slot None: a leafless tree
-        return jax.vmap(functools.partial(_window_areas, budget=budget))(*picked, points, lo, hi)
+        return jax.vmap(fn)(*picked, points, lo, hi)
 
-    def clamp(polygons, edges):
-        return _Budget(min(polygons, n_poly, 32), edges)
+    def clamp(polygons, edges, chunks=None):
+        return _Budget(min(polygons, n_poly, 32), edges, chunks)
 
     second = clamp(config.second_chance_polygons, config.second_chance_edges)
-    areas, overflow = run(clamp(config.polygons_per_window, config.edges_per_window))
+    first = clamp(config.polygons_per_window, config.edges_per_window,
+                  config.chunks_per_window if chunked else None)  # fmt: skip
+    areas, overflow = run(first)
     capacity = min(n_windows, max(1, math.ceil(config.second_chance_fraction * n_windows)))
     # The overflowing windows in index order, padded to whole passes with n_windows.
     n_passes = -(-n_windows // capacity)

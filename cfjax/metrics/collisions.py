@@ -88,6 +88,7 @@ def no_at_fault_collision(
     at_fault_lateral: Bool[Array, "41"],
     config: PDMConfig = PDMConfig(),
     agent_corners: Float[Array, "A 51 4 2"] | None = None,
+    overlap: Bool[Array, "41 A"] | None = None,
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """NC and the first at-fault step for one proposal.
 
@@ -95,7 +96,8 @@ def no_at_fault_collision(
     agent behind (> 150 deg from the rear axle); front bumper FL-FR meets the agent; lateral.
     At fault: stopped track, front, or lateral with `at_fault_lateral` (multiple lanes or
     off-road). Not-at-fault contacts are ignored at later steps, so an agent counts when its
-    first contact is at fault (`_first_hits`).
+    first contact is at fault (`_first_hits`). `overlap` (T, A): the ego box of each step
+    meets the present agent's box of that step, if already computed.
     """
     n = states.shape[0]
     dtype = states.dtype
@@ -103,8 +105,9 @@ def no_at_fault_collision(
     if agent_corners is None:
         agent_corners = _agent_corners(scene)
     agents = jnp.swapaxes(agent_corners[:, :n], 0, 1)  # (T, A, 4, 2)
-    present = jnp.swapaxes(scene.agent_present[:, :n], 0, 1) & scene.agent_valid[None]  # (T, A)
-    overlap = boxes_intersect(corners[:, None], agents) & present
+    if overlap is None:  # else given: TTC's at f = 0 (`_ttc_overlap`), the same boxes
+        present = jnp.swapaxes(scene.agent_present[:, :n], 0, 1) & scene.agent_valid[None]
+        overlap = boxes_intersect(corners[:, None], agents) & present  # (T, A)
 
     hit, t_hit = _first_hits(overlap)
     # The collision type is needed only at each agent's first contact.
@@ -138,6 +141,7 @@ def time_to_collision(
     risky_area: Bool[Array, "41"],
     config: PDMConfig = PDMConfig(),
     agent_corners: Float[Array, "A 51 4 2"] | None = None,
+    overlap: Bool[Array, "41 F A"] | None = None,
 ) -> tuple[Float[Array, ""], Float[Array, ""]]:
     """TTC in {0, 1} and the first violating step for one proposal.
 
@@ -147,23 +151,15 @@ def time_to_collision(
     axle at t) or, where `risky_area` (multiple lanes, off-road, rear axle in an
     intersection), not behind (<= 150 deg); otherwise the agent is ignored from then on.
     With the sticky list over the (t, f) pairs in the official order, an agent counts when
-    its first contact violates (`_first_hits`).
+    its first contact violates (`_first_hits`). `overlap`: `_ttc_overlap`, if already computed.
     """
     n = states.shape[0]
     dtype = states.dtype
     future = jnp.asarray(config.ttc_future_steps)
-    corners = ego_box_corners(states[:, :3])  # (T, 4, 2)
     speed = jnp.hypot(states[:, 3], states[:, 4])
-    h = states[:, 2]
-    velocity = speed[:, None] * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)  # (T, 2)
-    shift = velocity[:, None, :] * (future.astype(dtype) * 0.1)[None, :, None]  # (T, F, 2)
-    ego = corners[:, None] + shift[:, :, None, :]  # (T, F, 4, 2)
     obs_idx = jnp.minimum(jnp.arange(n)[:, None] + future[None, :], NUM_OBSERVATION_STEPS - 1)
-    if agent_corners is None:
-        agent_corners = _agent_corners(scene)
-    agents = jnp.moveaxis(agent_corners[:, obs_idx], 0, 2)  # (T, F, A, 4, 2)
-    present = jnp.moveaxis(scene.agent_present[:, obs_idx], 0, 2) & scene.agent_valid[None, None]
-    overlap = boxes_intersect(ego[:, :, None], agents) & present  # (T, F, A)
+    if overlap is None:
+        overlap = _ttc_overlap(scene, states, config, agent_corners)
     overlap = overlap & (speed >= config.ttc_stopped_speed)[:, None, None]
 
     n_f = future.shape[0]
@@ -181,15 +177,50 @@ def time_to_collision(
     return ttc, first
 
 
+def _ttc_overlap(
+    scene: PDMScene,
+    states: Float[Array, "41 11"],
+    config: PDMConfig,
+    agent_corners: Float[Array, "A 51 4 2"] | None = None,
+) -> Bool[Array, "41 F A"]:
+    """TTC's contacts before its speed test: the ego box of step t shifted by its velocity
+    x 0.1 f meets the present agent's box of observation t + f, per look-ahead f."""
+    n = states.shape[0]
+    dtype = states.dtype
+    future = jnp.asarray(config.ttc_future_steps)
+    corners = ego_box_corners(states[:, :3])  # (T, 4, 2)
+    speed = jnp.hypot(states[:, 3], states[:, 4])
+    h = states[:, 2]
+    velocity = speed[:, None] * jnp.stack([jnp.cos(h), jnp.sin(h)], -1)  # (T, 2)
+    shift = velocity[:, None, :] * (future.astype(dtype) * 0.1)[None, :, None]  # (T, F, 2)
+    ego = corners[:, None] + shift[:, :, None, :]  # (T, F, 4, 2)
+    obs_idx = jnp.minimum(jnp.arange(n)[:, None] + future[None, :], NUM_OBSERVATION_STEPS - 1)
+    if agent_corners is None:
+        agent_corners = _agent_corners(scene)
+    agents = jnp.moveaxis(agent_corners[:, obs_idx], 0, 2)  # (T, F, A, 4, 2)
+    present = jnp.moveaxis(scene.agent_present[:, obs_idx], 0, 2) & scene.agent_valid[None, None]
+    return boxes_intersect(ego[:, :, None], agents) & present  # (T, F, A)
+
+
 def _collisions(
     scene: PDMScene, states: Float[Array, "41 11"], areas, config: PDMConfig, agent_corners=None
 ) -> dict[str, Float[Array, ""]]:
-    """NC and TTC (with their first steps) of one proposal."""
+    """NC and TTC (with their first steps) of one proposal.
+
+    Why NC takes TTC's contacts at f = 0: the shift is then velocity x 0 = +-0, so the ego
+    corners are NC's (x + 0 = x, up to the sign of a zero, which no comparison sees) and the
+    agent boxes are those of step t: the same test, computed once.
+    """
     multiple_lanes, non_drivable, _, in_intersection = areas
+    overlap = _ttc_overlap(scene, states, config, agent_corners)
+    f0 = config.ttc_future_steps.index(0) if 0 in config.ttc_future_steps else None
+    nc_overlap = None if f0 is None or states.shape[0] > NUM_OBSERVATION_STEPS else overlap[:, f0]
     lateral = multiple_lanes | non_drivable
-    nc, collision_time = no_at_fault_collision(scene, states, lateral, config, agent_corners)
+    nc, collision_time = no_at_fault_collision(
+        scene, states, lateral, config, agent_corners, nc_overlap
+    )
     risky = multiple_lanes | non_drivable | in_intersection
-    ttc, ttc_time = time_to_collision(scene, states, risky, config, agent_corners)
+    ttc, ttc_time = time_to_collision(scene, states, risky, config, agent_corners, overlap)
     return {"nc": nc, "collision_time": collision_time, "ttc": ttc, "ttc_time": ttc_time}
 
 

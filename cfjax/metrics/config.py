@@ -43,6 +43,10 @@ class PDMConfig:
     polygons_per_window: int | None = 8
     edges_per_window: int | None = None
     cull_windows: int = 4
+    # Rings of more than 32 edges (NAVSIM's): the first tier tests only the chunks of 32 edges
+    # of its rings that can meet a window point's crossing ray, at most this many per window
+    # (`areas._pick_chunks`; None: every edge of the rings). Unused with edges_per_window.
+    chunks_per_window: int | None = 24
     second_chance_polygons: int = 16
     second_chance_edges: int | None = None
     second_chance_fraction: float = 0.05
