@@ -171,7 +171,7 @@ def time_scores(score_fns: dict, scene, cands, repeats: int) -> dict:
         out[name] = {"compile_s": time.perf_counter() - t0,
                      "compile_cpu_s": time.process_time() - c0}  # fmt: skip
     times = {name: [] for name in compiled}
-    for name, fn in compiled.items():
+    for fn in compiled.values():
         jax.block_until_ready(fn(scene, cands))  # warm-up
     for _ in range(repeats):
         for name, fn in compiled.items():
@@ -217,7 +217,7 @@ def area_floor(scene, cands) -> dict:
     near_np = np.asarray(near)
     edge_tests = 0.0
     for i in range(b):
-        keep = (e["y_lo"][i][None] <= hi_[i, :, None, None, 1])
+        keep = e["y_lo"][i][None] <= hi_[i, :, None, None, 1]
         keep &= e["y_hi"][i][None] >= lo_[i, :, None, None, 1]
         keep &= e["x_hi"][i][None] >= lo_[i, :, None, None, 0] - A._EDGE_MARGIN
         edge_tests += float((keep & near_np[i][..., None]).sum())
@@ -305,8 +305,10 @@ def main(args: Args) -> dict:
         result["oracle"] = time_oracle(args)
     result["matmul_after"] = matmul_reference()
     result["load_average_after"] = list(os.getloadavg())
-    print(f"\n{'case':>12} {'code':>9} {'compile s':>10} {'run s':>8} {'cand/s':>9} "
-          f"{'us/cand':>8} {'floor us/cand':>14} {'x floor':>8} {'edge floor':>11} {'x':>6}")  # fmt: skip
+    print(
+        f"\n{'case':>12} {'code':>9} {'compile s':>10} {'run s':>8} {'cand/s':>9} "
+        f"{'us/cand':>8} {'floor us/cand':>14} {'x floor':>8} {'edge floor':>11} {'x':>6}"
+    )
     for r in rows:
         floor = r["area_floor"]
         floor_us = 1e6 * floor["floor_s"] / floor["candidates"]

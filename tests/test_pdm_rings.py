@@ -131,7 +131,7 @@ def test_culling_tiers_equal_testing_every_ring_on_objects_with_holes():
                 objects=objects,
                 num_polygons=40,
                 num_vertices=4,
-            )  # fmt: skip
+            )
         )
         s = np.zeros(paths.shape[:2] + (11,), np.float32)
         s[..., :3] = paths
@@ -174,9 +174,14 @@ def test_chunk_cull_of_long_rings_equals_testing_every_ring():
         rings, layers, objects, route, paths = _ring_world(rng)
         scenes.append(
             PDMScene.from_polygons(
-                [_densify(r, 19) for r in rings], layers, _LINE, on_route=route,
-                objects=objects, num_polygons=40, num_vertices=80,
-            )  # fmt: skip
+                [_densify(r, 19) for r in rings],
+                layers,
+                _LINE,
+                on_route=route,
+                objects=objects,
+                num_polygons=40,
+                num_vertices=80,
+            )
         )
         s = np.zeros(paths.shape[:2] + (11,), np.float32)
         s[..., :3] = paths
