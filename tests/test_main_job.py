@@ -97,6 +97,12 @@ def test_evaluate_cli_reproduces_the_main_jobs_rows(job, capsys):
     (summary,) = json.loads((run_dir / "bev" / "evaluate" / "test.json").read_text()).values()
     want = results["test"][M.METHODS[2]]
     np.testing.assert_allclose([summary[k] for k in want], list(want.values()), rtol=1e-6)
+    # --stage 1: the shared stage I alone, the Chain-only row
+    assert E.main([str(run_dir / "bev_vlm"), "--stage", "1", "--batch-size", "4"]) == 0
+    report = run_dir / "bev_vlm" / "evaluate" / "test_stage1.json"
+    (summary,) = json.loads(report.read_text()).values()
+    want = results["test"][M.METHODS[1]]
+    np.testing.assert_allclose([summary[k] for k in want], list(want.values()), rtol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -107,6 +113,8 @@ def test_evaluate_cli_reproduces_the_main_jobs_rows(job, capsys):
         (["{run}/bev", "--data-path", "{run}/nodata"], "no data set at"),
         (["{run}/bev", "--step", "7"], "has no step 7"),
         (["{run}/bev", "--num-scenes", "-1"], "--num-scenes: got -1"),
+        (["{run}/bev", "--stage", "3"], "--stage: got 3"),
+        (["{run}/bev", "--stage", "1"], "stage1/checkpoints holds no checkpoint"),
     ],
 )
 def test_evaluate_cli_names_a_bad_run_split_or_option(job, capsys, argv, says):

@@ -27,7 +27,9 @@ TOKENS = [
     "8ad306de3a856ad2",
     "8e58ae95483fa564",
     "bed62b09053a7a40",
+    "728010d2db6b8af6",  # shared_027_blocked: nuPlan's TTC arccos quirk (QUIRK)
 ]
+QUIRK = "728010d2db6b8af6"
 BROKEN = "77a1a945f2a4260f"  # packed without its occupancy boxes: fails the pack
 # navsim PDMResults name -> cfjax field
 NAMES = {"no_at_fault_collisions": "nc", "drivable_area_compliance": "dac",
@@ -68,7 +70,7 @@ def test_constant_velocity_matches_navsim(packed, tmp_path, capsys):
     printed = capsys.readouterr().out
     # The broken scene is counted and listed, never silently dropped: exit status 1.
     assert rc == 1
-    assert "N = 9 tokens, 8 scored" in printed and "0 failed, 1 skipped" in printed
+    assert "N = 10 tokens, 9 scored" in printed and "0 failed, 1 skipped" in printed
     assert f"skipped: {BROKEN}" in printed
     pred = read_predictions(out / "predictions.npz", expected_tokens=TOKENS)
     assert pred["meta"]["method"] == "constant_velocity" and pred["meta"]["times"] == "navsim"
@@ -76,7 +78,10 @@ def test_constant_velocity_matches_navsim(packed, tmp_path, capsys):
         got = {k: z[k] for k in z.files}
     assert list(got["token"]) == list(pred["token"]) and list(got["skipped_token"]) == [BROKEN]
     md = (out / "cfjax_scores.md").read_text()
-    assert "N = 9 tokens" in md and BROKEN in md
+    assert "N = 10 tokens" in md and BROKEN in md
+    # navsim's PDMResults names, so compare_scores.py reads them without its alias note.
+    assert set(NAMES) <= set(got) and not {"nc", "ttc", "pdms"} & set(got)
+    got = {v: got[n] for n, v in NAMES.items()} | got
     rows, poses, want = _navsim("constant_velocity")
     idx = [rows[str(t)] for t in pred["token"]]
     # cfjax's constant velocity (speed x t in float32) vs the fixture's candidate (float64
@@ -89,6 +94,24 @@ def test_constant_velocity_matches_navsim(packed, tmp_path, capsys):
     for name, tol in (("ep", 1e-6), ("pdms", 1e-6), ("progress_raw", 1e-4)):
         np.testing.assert_allclose(got[name], want[name][idx], rtol=0, atol=tol, err_msg=name)
     assert not got["near_reach"].any()
+    # nuPlan's TTC arccos quirk on QUIRK (the module docstring's known difference). On the
+    # fixture's constant-velocity candidate navsim's TTC is 0, and evaluate's too (above). On
+    # evaluate's own constant-velocity poses (< 1e-5 m from it) navsim's scorer gave TTC 1
+    # (measured: make_submission + run_pdm_score_from_submission, docs/navsim.md step 9): its
+    # float64 global arccos of the blocking object exactly ahead is NaN, and the float64
+    # global path of cfjax.navsim.crosscheck reproduces that. evaluate cannot (float32 ego
+    # frame): its TTC there stays 0.
+    from cfjax.navsim.crosscheck import score_caches
+    from cfjax.navsim.metric_cache import load_metric_cache
+
+    q = list(pred["token"]).index(QUIRK)
+    assert got["ttc"][q] == want["ttc"][idx][q] == 0.0 and got["nc"][q] == 0.0
+    mc = load_metric_cache(ROOT / "metric_cache" / f"{QUIRK}.npz", QUIRK)
+    ours = pred["poses"][q].astype(np.float64)
+    theirs = poses[idx][q].astype(np.float64)
+    g = score_caches([mc], np.stack([ours, theirs])[None], batch=1)
+    assert g["ttc"][0].tolist() == [1.0, 0.0]  # float64 global: quirk on ours only
+    assert g["nc"][0].tolist() == [0.0, 0.0] and g["pdms"][0].tolist() == [0.0, 0.0]
 
 
 def test_tiny_planner_through_the_same_path(packed, tmp_path):
@@ -121,7 +144,7 @@ def test_tiny_planner_through_the_same_path(packed, tmp_path):
     result = E.evaluate_packed(packed, (graphdef, state), num_steps=2, batch_size=BATCH)
     assert sorted(result["token"]) == sorted(TOKENS) and not result["failed"]
     assert list(result["skipped"]) == [BROKEN]
-    assert np.isfinite(result["poses"]).all() and result["poses"].shape == (8, 8, 3)
+    assert np.isfinite(result["poses"]).all() and result["poses"].shape == (9, 8, 3)
     for name in E.SUBSCORES:
         assert ((result[name] >= 0) & (result[name] <= 1)).all(), name
     # The scores are those of the planned poses: rescoring them gives the same numbers.

@@ -120,7 +120,8 @@ def test_staging_helper_matches_the_real_exporter():
 def test_round_trip_every_field(packed):
     base, tokens, manifest = packed
     recs = _records(base)
-    assert sorted(recs) == tokens and manifest["navsim"]["num_packed"] == len(tokens) == 43
+    assert sorted(recs) == tokens
+    assert NP.split_info(manifest, "navtest")["num_packed"] == len(tokens) == 43
     assert manifest["splits"]["navtest"]["scenes"] == 43
     names = {f.name for f in FIELDS} | {f.name for f in NAVSIM_FIELDS}
     for token in tokens:
@@ -263,6 +264,7 @@ def test_bev_drivable_is_the_even_odd_area_of_the_rings(packed):
 def test_statistics_and_padding(packed, tmp_path):
     base, tokens, manifest = packed
     nav = manifest["navsim"]
+    one = NP.split_info(manifest, "navtest")
     sizes = {k: [] for k in NP.SIZE_FIELDS}
     for t in tokens:
         st = _staging_scene(base, t)
@@ -272,10 +274,11 @@ def test_statistics_and_padding(packed, tmp_path):
         extra = set(st["history_tokens"]) - set(st["observation_tokens"])
         sizes["agents"].append(len(st["observation_tokens"]) + len(extra))
     for k, v in sizes.items():
-        assert nav["statistics"][k]["max"] == max(v) == nav["padding"][k]
-        assert nav["statistics"][k]["p99.9"] == pytest.approx(np.percentile(v, 99.9))
-    assert nav["reach_m"] == NP.DEFAULT_REACH and nav["reductions"]["objects_dropped"] == 0
-    assert nav["tokens_sha256"] == NP.token_list_sha256(tokens)
+        assert one["statistics"][k]["max"] == max(v) == nav["padding"][k] == one["padding"][k]
+        assert one["statistics"][k]["p99.9"] == pytest.approx(np.percentile(v, 99.9))
+    assert nav["reach_m"] == NP.DEFAULT_REACH and one["reductions"]["objects_dropped"] == 0
+    assert one["tokens_sha256"] == NP.token_list_sha256(tokens) and nav["vlm_length"] == 0
+    assert (base / "packed" / "tokens" / "navtest.txt").read_text().split() == tokens
     # The padding fits every scene: one batch of all of them pads without error.
     pad = PadConfig(**nav["padding"], vlm_length=1)
     batch = next(make_iterator(str(base / "packed" / "navtest"), 43, pad=pad, shuffle=False,
@@ -286,14 +289,14 @@ def test_statistics_and_padding(packed, tmp_path):
     # --stats: the statistics only, nothing written.
     lines: list[str] = []
     out = NP.pack(base / "staging", tmp_path / "stats_only", stats_only=True, log=lines.append)
-    assert out["statistics"] == nav["statistics"] and not (tmp_path / "stats_only").exists()
+    assert out["statistics"] == one["statistics"] and not (tmp_path / "stats_only").exists()
     assert "N = 43" in lines[-1]
 
 
 def test_reach_box_drops_only_what_lies_outside(packed, tmp_path):
     base, tokens, _ = packed
     manifest = _pack(base / "staging", tmp_path / "r20", reach=20.0)
-    red = manifest["navsim"]["reductions"]
+    red = NP.split_info(manifest, "navtest")["reductions"]
     assert red["objects_dropped"] > 0 and manifest["navsim"]["reach_m"] == 20.0
     recs = _records_at(tmp_path / "r20")
     for t in tokens[:10]:
@@ -354,7 +357,8 @@ def test_bad_scenes_name_file_token_field(tmp_path):
     assert "shard_00001.npz" in fails[short]["file"] and "metric-cache" in fails[short]["error"]
     for f in fails.values():
         assert f["token"] in f["error"] and f["field"] in f["error"] and f["file"] in f["error"]
-    assert manifest["navsim"]["failed_tokens"] == sorted(fails)
+    assert NP.split_info(manifest, "navtest")["failed_tokens"] == sorted(fails)
+    assert all(f["split"] == "navtest" for f in fails.values())
     assert manifest["splits"]["navtest"]["scenes"] == 2
     assert "N = 5 tokens, 2 packed, 3 failed" in manifest["_log"][0]
     # The CLI: the same counts printed, exit status 1 when a scene failed.
@@ -374,7 +378,7 @@ def test_partial_shard_and_budget(tmp_path):
     fails = _failures(tmp_path / "out")
     assert len(fails) == 1 and fails[0]["file"] == str(path) and fails[0]["token"] == "*"
     assert "not a readable npz" in fails[0]["error"]
-    assert manifest["navsim"]["unreadable_staging_files"] == ["shard_00001.npz"]
+    assert NP.split_info(manifest, "navtest")["unreadable_staging_files"] == ["shard_00001.npz"]
     assert (
         "N = 4 tokens, 2 packed, 0 failed, 1 unreadable staging files (2 tokens"
         in (manifest["_log"][0])
@@ -443,3 +447,60 @@ def test_several_output_shards_in_token_order(packed, tmp_path):
     src = SceneSource(str(tmp_path / "small" / "navtest"))
     assert [decode_token(src[i]["token"]) for i in range(len(src))] == tokens
     assert [int(src[i]["scene_id"]) for i in range(len(src))] == list(range(43))
+
+
+def test_train_and_test_splits_in_one_set(packed, tmp_path):
+    """pack + pack --add: one set with both splits, one padding (the maxima over both), the
+    per-split token hashes, scene ids unique over the splits, and the refusals."""
+    base, tokens, _ = packed
+    small = tokens[:5]  # the test split; the rest train
+    write_staging(ROOT, tmp_path / "st_train", tokens=tokens[5:])
+    write_staging(ROOT, tmp_path / "st_test", tokens=small)
+    out = tmp_path / "set"
+    first = _pack(tmp_path / "st_train", out, split="train")
+    before = (out / "train" / "shard_00000.cfs").read_bytes()
+    both = _pack(tmp_path / "st_test", out, split="test", add=True)
+    assert sorted(both["splits"]) == ["test", "train"]
+    assert both["splits"]["train"] == first["splits"]["train"]
+    assert (out / "train" / "shard_00000.cfs").read_bytes() == before  # untouched
+    assert read_manifest(str(out))["splits"] == both["splits"]  # what the loader reads
+    nav = both["navsim"]
+    for split, toks in (("train", tokens[5:]), ("test", small)):
+        assert nav["splits"][split]["tokens_sha256"] == NP.token_list_sha256(toks)
+        assert (out / "tokens" / f"{split}.txt").read_text().split() == toks
+    for k in NP.SIZE_FIELDS:
+        own = [nav["splits"][s]["padding"][k] for s in ("train", "test")]
+        assert nav["padding"][k] == max(own)
+    # The smaller split's scenes pad to the set's sizes (one batch shape for both splits).
+    pad = PadConfig(**nav["padding"], vlm_length=1)
+    for split, n in (("train", len(tokens) - 5), ("test", 5)):
+        batch = next(make_iterator(str(out / split), n, pad=pad, shuffle=False, num_epochs=1))
+        assert batch["centerline"].shape == (n, nav["padding"]["centerline"], 3)
+        assert batch["polygon_vertices"].shape[1:3] == (nav["padding"]["polygons"],
+                                                        nav["padding"]["vertices"])  # fmt: skip
+    ids = [int(r["scene_id"]) for r in _records_at_split(out, "train")]
+    ids += [int(r["scene_id"]) for r in _records_at_split(out, "test")]
+    assert sorted(ids) == list(range(len(tokens)))
+    # A token in two splits, a split that exists, another reach: refused, nothing written.
+    write_staging(ROOT, tmp_path / "st_dup", tokens=[tokens[7], tokens[8]])
+    with pytest.raises(NP.PackError, match="in split 'train'") as err:
+        _pack(tmp_path / "st_dup", out, split="val", add=True)
+    assert err.value.scene == tokens[7] and err.value.field == "tokens"
+    with pytest.raises(NP.PackError, match="has split 'test' already"):
+        _pack(tmp_path / "st_test", out, split="test", add=True)
+    with pytest.raises(NP.PackError, match="navsim.reach_m|--reach"):
+        _pack(tmp_path / "st_dup", out, split="val2", add=True, reach=20.0)
+    assert sorted(read_manifest(str(out))["splits"]) == ["test", "train"]
+    assert sorted(p.name for p in out.iterdir()) == ["failures.jsonl", "manifest.json", "test",
+                                                      "tokens", "train"]  # fmt: skip
+    with pytest.raises(FileNotFoundError, match="without --add"):
+        _pack(tmp_path / "st_test", tmp_path / "absent", split="test", add=True)
+    # Without --add an existing OUT is refused; the CLI says --add.
+    assert NP.main(["pack", str(tmp_path / "st_test"), str(out), "--split", "x"]) == 2
+    assert NP.main(["pack", str(tmp_path / "st_dup"), str(out), "--split", "val",
+                    "--add"]) == 2  # fmt: skip
+
+
+def _records_at_split(root: Path, split: str) -> list[dict]:
+    src = SceneSource(str(root / split))
+    return [src[i] for i in range(len(src))]

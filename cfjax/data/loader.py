@@ -29,6 +29,7 @@ import glob
 import json
 import math
 import os
+import pathlib
 import typing
 import warnings
 from typing import Literal
@@ -377,6 +378,31 @@ class PadConfig:
                                  f"{2 if f.name == 'centerline' else 1}")  # fmt: skip
 
 
+def pad_config(manifest: dict) -> PadConfig:
+    """The padding of a data set: a packed NAVSIM set's manifest sizes (`navsim.padding`, the
+    maxima over all its splits, so every split batches to one shape; VLM length 1, as it holds
+    no VLM states), else the defaults (the synthetic world's sizes)."""
+    nav = manifest.get("navsim")
+    if isinstance(nav, dict) and isinstance(nav.get("padding"), dict):
+        return PadConfig(**nav["padding"], vlm_length=max(1, int(nav.get("vlm_length", 0))))
+    return PadConfig()
+
+
+def dataset_padding(path: str | list[str]) -> PadConfig:
+    """`pad_config` of the data set holding `path` (a split folder or shard files: the
+    manifest is in the folder above), or the defaults when there is no manifest there."""
+    first = pathlib.Path(path[0] if isinstance(path, (list, tuple)) and path else str(path))
+    folder = first.parent if first.suffix else first
+    for root in (folder.parent, folder):
+        manifest = root / MANIFEST
+        if manifest.is_file():
+            try:
+                return pad_config(json.loads(manifest.read_text()))
+            except (OSError, ValueError):
+                return PadConfig()  # read_manifest names a broken manifest where it matters
+    return PadConfig()
+
+
 def _fit(name: str, n: int, cap: int, scene) -> None:
     if n > cap:
         raise FieldShapeError("<batch>", scene, name, f"{n} entries exceed the padding size "
@@ -578,7 +604,7 @@ class _WithholdVLM(grain.transforms.Map):
 def make_dataset(
     path: str | list[str],
     batch_size: int,
-    pad: PadConfig = PadConfig(),
+    pad: PadConfig | None = None,
     seed: int = 0,
     shuffle: bool = True,
     num_epochs: int | None = None,
@@ -599,6 +625,8 @@ def make_dataset(
     1-process run with batch_size x count, whatever the process count. num_epochs None repeats
     forever. on_bad_scene / check: see `SceneSource`; the source is `dataset.scene_source`.
     withhold_vlm: give every scene without its VLM states (`_WithholdVLM`).
+    pad: None pads to the data set's own sizes (`dataset_padding`: a packed NAVSIM set's
+    manifest, else the synthetic world's defaults).
     Raises ValueError when a finite number of epochs gives no full batch (drop_remainder).
     """
     if not _positive_int(batch_size):
@@ -609,6 +637,8 @@ def make_dataset(
         raise ValueError(f"make_dataset: shard_count {shard_count!r}, wanted >= 1")
     if not 0 <= shard_index < shard_count:
         raise ValueError(f"make_dataset: shard_index {shard_index} not in [0, {shard_count})")
+    if pad is None:
+        pad = dataset_padding(path)
     if not isinstance(pad, PadConfig):
         raise TypeError(f"make_dataset: pad must be a PadConfig, got {type(pad).__name__}")
     source = SceneSource(path, on_bad_scene=on_bad_scene, check=check)

@@ -1,6 +1,7 @@
 """Pack NAVSIM staging files into a cfjax data set (no navsim needed).
 
     python -m cfjax.data.navsim pack STAGING OUT [--split navtest] [--stats]
+    python -m cfjax.data.navsim pack STAGING2 OUT --split test --add     # one more split
 
 STAGING is what `navsim_bridge/export.py` writes (its module docstring): `shard_*.npz`
 files, each with `tokens` (n,) and, for scene i, arrays `{i:05d}/<name>`: the log-side
@@ -8,12 +9,22 @@ arrays (`LOG_REQUIRED`) and a metric cache in cfjax's metric-cache layout
 (`cfjax.navsim.metric_cache.REQUIRED`, global frame, float64), plus `manifest.json` and
 `failures.jsonl` of the export. OUT becomes a data set `cfjax.data.loader` reads:
 
-    OUT/manifest.json            schema version, split, token-list SHA-256, the staging
-                                 manifest, reach box, padding sizes and per-field statistics
+    OUT/manifest.json            schema version, splits, world (BEV raster, VLM width),
+                                 bev_channels and `navsim`: reach box, the padding sizes
+                                 (the maxima over every split) and per split
+                                 (`navsim.splits[name]`) the staging manifest, token-list
+                                 SHA-256s, failed tokens, statistics and its own maxima
     OUT/<split>/shard_*.cfs      one record per scene: `cfjax.data.schema.FIELDS` plus the
                                  `navsim` field group (token, timestamp_us, polygon_object,
                                  reference_states)
-    OUT/failures.jsonl           one line per scene that was not packed (file, token, field)
+    OUT/tokens/<split>.txt       the split's tokens (packed and failed), one a line
+    OUT/failures.jsonl           one line per scene that was not packed (split, file, token,
+                                 field)
+
+A set for `experiments.train` needs a `train` and a `test` split: pack one staging folder,
+then add the other with --add (same --reach and --vlm-dim). --add refuses a token that is
+in a split of OUT already, and a split name OUT has; it writes the new split folder
+complete before it replaces the manifest, so OUT always reads as a whole set.
 
 Every record is in the frame-3 rear-axle frame (x forward, y left): transforms are done in
 float64 from the global metric cache, then cast to float32. The model inputs: the BEV raster
@@ -55,7 +66,7 @@ from cfjax.data.schema import SCHEMA_VERSION, DataError, encode_token, validate_
 from cfjax.data.shards import write_shard
 from cfjax.metrics.scene import AGENT_TYPES, NUM_OBSERVATION_STEPS, MapLayer, ObjectType
 
-PACK_VERSION = 1
+PACK_VERSION = 2  # 2: several splits per set (navsim.splits)
 SCENE_TYPE_NAVSIM = 5  # world scene types are 0 .. 4
 GROUPS = ("navsim",)
 DEFAULT_REACH = 150.0  # m
@@ -547,20 +558,65 @@ def _budgets(args) -> dict[str, int | None]:
             "centerline": args.max_centerline, "agents": args.max_agents}  # fmt: skip
 
 
+def _read_tokens_file(path: str) -> list[str]:
+    with open(path) as fh:
+        return [line.strip() for line in fh if line.strip()]
+
+
+def _existing_set(out: str, split: str, reach: float, vlm_dim: int, world: dict,
+                  channels: list) -> tuple[dict, dict[str, str]]:  # fmt: skip
+    """(manifest, token -> its split) of the packed set `out` that --add extends; refuses a
+    set packed with another reach / VLM width / raster, or one that has `split` already."""
+    manifest = read_packed_manifest(out)
+    path = os.path.join(out, "manifest.json")
+    nav = manifest["navsim"]
+    if split in manifest["splits"]:
+        raise PackError(path, "-", f"splits.{split}", f"{out} has split {split!r} already "
+                        f"(splits {sorted(manifest['splits'])}); pick another --split name or "
+                        "repack the whole set")  # fmt: skip
+    for field, have, want in (("navsim.reach_m", nav["reach_m"], float(reach)),
+                              ("world", manifest.get("world"), world),
+                              ("bev_channels", manifest.get("bev_channels"),
+                               channels)):  # fmt: skip
+        if have != want:
+            raise PackError(path, "-", field, f"the set has {have!r}, this pack would write "
+                            f"{want!r} (--reach / --vlm-dim must be the set's)")  # fmt: skip
+    owner: dict[str, str] = {}
+    for name in manifest["splits"]:
+        listed = os.path.join(out, "tokens", f"{name}.txt")
+        if not os.path.exists(listed):
+            why = (f"absent: the token list of split {name!r} (needed to refuse a token in "
+                   "two splits); repack the set")  # fmt: skip
+            raise PackError(listed, "-", "tokens", why)
+        for t in _read_tokens_file(listed):
+            owner[t] = name
+    return manifest, owner
+
+
 def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navtest",
          stats_only: bool = False, reach: float = DEFAULT_REACH, shard_size: int = 256,
          vlm_dim: int = DEFAULT_VLM_DIM, budgets: dict | None = None, overwrite: bool = False,
-         log=print) -> dict:  # fmt: skip
+         log=print, add: bool = False) -> dict:  # fmt: skip
     """Pack (module docstring); returns the manifest (stats_only: the statistics only).
 
-    Written into a temporary sibling folder and renamed to `out` at the end, so `out`
-    exists only complete. Raises FileExistsError if `out` exists and not overwrite."""
+    add False: a new set with one split, written into a temporary sibling folder and renamed
+    to `out` at the end, so `out` exists only complete; FileExistsError if `out` exists and
+    not overwrite. add True: `split` is added to the packed set `out` (same reach, raster and
+    VLM width; a token of the staging that is in one of its splits already is refused before
+    anything is written); the split folder is renamed in complete, then the manifest is
+    replaced, with the padding the maximum over all splits (the loader pads every split to
+    it). Scene ids continue after the set's tokens, so they stay unique over the splits."""
     from cfjax.world.bev import CHANNELS, BevConfig
 
     staging, out = str(staging), str(out)
+    if not split or "/" in split or split.startswith(".") or split == "tokens":
+        raise ValueError(f"--split: {split!r}, wanted a folder name (not 'tokens')")
     budgets = {k: v for k, v in (budgets or {}).items() if v is not None}
-    if not stats_only and os.path.exists(out) and not overwrite:
-        raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
+    if add and overwrite:
+        raise ValueError("--add and --overwrite exclude each other")
+    if not stats_only and not add and os.path.exists(out) and not overwrite:
+        raise FileExistsError(f"{out} exists; pass --overwrite to replace it, or --add to add "
+                              f"split {split!r} to it")  # fmt: skip
     files = staging_files(staging)
     source_manifest = None
     src_path = os.path.join(staging, "manifest.json")
@@ -571,6 +627,12 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
     bev_cfg = BevConfig()
     world = {"bev": {"size": bev_cfg.size, "resolution": bev_cfg.resolution,
                      "behind": bev_cfg.behind}, "vlm_dim": int(vlm_dim)}  # fmt: skip
+    old, owner = None, {}
+    if add and not stats_only and not os.path.exists(os.path.join(out, "manifest.json")):
+        raise FileNotFoundError(f"{out}: no packed set to add split {split!r} to; pack its "
+                                "first split without --add")  # fmt: skip
+    if add and not stats_only:
+        old, owner = _existing_set(out, split, reach, vlm_dim, world, list(CHANNELS))
     failures: list[dict] = []
     # Pass 1: the tokens of every shard (an npz member read alone), for the scene ids.
     shard_tokens: dict[str, list[str]] = {}
@@ -592,11 +654,21 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
                 raise PackError(f, t, "tokens", f"token repeats one of {seen[t]}")
             seen[t] = f
     all_tokens = sorted(set(seen) | {x["token"] for x in failures if x["token"] != "*"})
-    scene_id = {t: i for i, t in enumerate(all_tokens)}
-    parent = os.path.dirname(os.path.abspath(out))
-    tmp = os.path.join(parent, f".{os.path.basename(out)}.tmp{os.getpid()}")
+    both = [t for t in all_tokens if t in owner]
+    if both:
+        where = seen.get(both[0], os.path.join(staging, "failures.jsonl"))
+        raise PackError(where, both[0], "tokens", f"token is in split {owner[both[0]]!r} of "
+                        f"{out} already ({len(both)} such tokens: {both[:5]}); a token may be "
+                        f"in one split only")  # fmt: skip
+    offset = len(owner)
+    scene_id = {t: offset + i for i, t in enumerate(all_tokens)}
+    if add:
+        tmp = os.path.join(out, f".{split}.tmp{os.getpid()}")
+    else:
+        parent = os.path.dirname(os.path.abspath(out))
+        tmp = os.path.join(parent, f".{os.path.basename(out)}.tmp{os.getpid()}")
     if not stats_only:
-        os.makedirs(parent, exist_ok=True)
+        os.makedirs(os.path.dirname(os.path.abspath(tmp)), exist_ok=True)
         if os.path.exists(tmp):
             shutil.rmtree(tmp)
         os.makedirs(os.path.join(tmp, split))
@@ -659,46 +731,88 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
         log(f"statistics of {split}: N = {n}, {len(sizes)} scenes readable, {len(failed)} "
             f"failed ({time.time() - start:.1f} s)")  # fmt: skip
         return {"statistics": stats, "failures": failures}
-    pad = {k: max(stats[k]["max"], 2 if k == "centerline" else 1) for k in SIZE_FIELDS}
-    navsim = {
-        "pack_version": PACK_VERSION, "reach_m": float(reach), "groups": list(GROUPS),
-        "source": source_manifest, "staging_files": [os.path.basename(f) for f in files],
+    own_pad = {k: max(stats[k]["max"], 2 if k == "centerline" else 1) for k in SIZE_FIELDS}
+    entry = {
+        "source": source_manifest, "staging": os.path.abspath(staging),
+        "staging_files": [os.path.basename(f) for f in files],
         "reductions": {k: int(sum(r[k] for r in reduced)) for k in
                        ("objects", "objects_dropped", "rings_dropped", "agents",
                         "agents_dropped")},
-        "statistics": stats, "padding": pad, "budgets": budgets,
+        "statistics": stats, "padding": own_pad, "budgets": budgets,
         "tokens_sha256": token_list_sha256(all_tokens),
         "packed_tokens_sha256": token_list_sha256(packed_tokens),
         "num_tokens": n, "num_packed": len(packed_tokens), "failed_tokens": failed,
         "tokens_in_unreadable_files": lost,
         "unreadable_staging_files": [os.path.basename(f) for f in unreadable],
+        "scene_id_offset": offset,
     }  # fmt: skip
-    with open(os.path.join(tmp, "failures.jsonl"), "w") as fh:
-        for x in failures:
-            fh.write(json.dumps(x, sort_keys=True) + "\n")
+    splits_nav = dict(old["navsim"]["splits"]) if old else {}
+    splits_nav[split] = entry
+    # One padding for every split: the loader pads each batch to the manifest's sizes.
+    pad = {k: max(s["padding"][k] for s in splits_nav.values()) for k in SIZE_FIELDS}
+    # vlm_length 0: no VLM states (the trainer refuses a Flow that reads them).
+    navsim = {"pack_version": PACK_VERSION, "reach_m": float(reach), "groups": list(GROUPS),
+              "padding": pad, "vlm_length": 0, "splits": splits_nav}  # fmt: skip
+    splits = dict(old["splits"]) if old else {}
+    splits[split] = {"scenes": len(packed_tokens), "shards": len(files_out), "files": files_out}
     manifest = {
         "schema_version": SCHEMA_VERSION,
         "generator": "cfjax.data.navsim",
         "world": world,
         "bev_channels": list(CHANNELS),
-        "splits": {split: {"scenes": len(packed_tokens), "shards": len(files_out),
-                           "files": files_out}},
+        "splits": splits,
         "navsim": navsim,
-    }  # fmt: skip
-    with open(os.path.join(tmp, "manifest.json"), "w") as fh:
-        json.dump(manifest, fh, indent=1, sort_keys=True)
-    if os.path.exists(out):
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    }
+    new_failures = [{**x, "split": split} for x in failures]
+    root = out if add else tmp
+    os.makedirs(os.path.join(root, "tokens"), exist_ok=True)
+    if add:
+        old_failures = []
+        if os.path.exists(os.path.join(out, "failures.jsonl")):
+            with open(os.path.join(out, "failures.jsonl")) as fh:
+                old_failures = [json.loads(line) for line in fh if line.strip()]
+        _write_atomic(os.path.join(out, "tokens", f"{split}.txt"),
+                      "".join(t + "\n" for t in all_tokens))  # fmt: skip
+        os.replace(os.path.join(tmp, split), os.path.join(out, split))
+        shutil.rmtree(tmp)
+        _write_atomic(os.path.join(out, "failures.jsonl"), "".join(
+            json.dumps(x, sort_keys=True) + "\n" for x in old_failures + new_failures))  # fmt: skip
+        # The manifest last: until it lists the split, the set reads as before.
+        _write_atomic(os.path.join(out, "manifest.json"),
+                      json.dumps(manifest, indent=1, sort_keys=True))  # fmt: skip
+    else:
+        with open(os.path.join(root, "tokens", f"{split}.txt"), "w") as fh:
+            fh.write("".join(t + "\n" for t in all_tokens))
+        with open(os.path.join(root, "failures.jsonl"), "w") as fh:
+            for x in new_failures:
+                fh.write(json.dumps(x, sort_keys=True) + "\n")
+        with open(os.path.join(root, "manifest.json"), "w") as fh:
+            json.dump(manifest, fh, indent=1, sort_keys=True)
+        if os.path.exists(out):
+            shutil.rmtree(out)
+        os.replace(tmp, out)
     whole = (f", {len(unreadable)} unreadable staging files ({lost} tokens by the export "
              "manifest)") if unreadable else ""  # fmt: skip
     log(f"pack {split}: N = {n} tokens, {len(packed_tokens)} packed, {len(failed)} failed{whole} "
-        f"({time.time() - start:.1f} s) -> {out}")  # fmt: skip
+        f"({time.time() - start:.1f} s) -> {out} (splits {sorted(splits)})")  # fmt: skip
     for x in failures[:20]:
         log(f"  failed: {x['error']}")
     if len(failures) > 20:
         log(f"  ... and {len(failures) - 20} more in {os.path.join(out, 'failures.jsonl')}")
     return manifest
+
+
+def _write_atomic(path: str, text: str) -> None:
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def split_info(manifest: dict, split: str) -> dict:
+    """The packed manifest's entry of one split (`navsim.splits[split]`: failed tokens,
+    token-list hashes, statistics, its own padding maxima, staging source)."""
+    return manifest["navsim"]["splits"][split]
 
 
 def read_packed_manifest(root: str | os.PathLike) -> dict:
@@ -760,15 +874,18 @@ def main(argv=None) -> int:
             "scene: a scene over it fails (default: none, the padding grows)",
         )
     q.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+    q.add_argument("--add", action="store_true", help="add --split to the packed set OUT "
+                   "(same --reach and --vlm-dim; a token in two splits is refused)")  # fmt: skip
     args = p.parse_args(argv)
     try:
         result = pack(args.staging, args.out, args.split, args.stats, args.reach,
-                      args.shard_size, args.vlm_dim, _budgets(args), args.overwrite)  # fmt: skip
-    except (FileNotFoundError, FileExistsError, DataError) as e:
+                      args.shard_size, args.vlm_dim, _budgets(args), args.overwrite,
+                      add=args.add)  # fmt: skip
+    except (FileNotFoundError, FileExistsError, ValueError, DataError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if "navsim" in result:
-        nav = result["navsim"]
+        nav = split_info(result, args.split)
         return 1 if nav["failed_tokens"] or nav["unreadable_staging_files"] else 0
     return 1 if result["failures"] else 0
 

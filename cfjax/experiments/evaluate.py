@@ -1,12 +1,13 @@
 """Evaluate a trained run folder: `cfjax-evaluate RUN_DIR [--split test] [--num-scenes N]
-[--ddim-steps N] [--step S] [--data-path PATH]` (from a checkout also
+[--ddim-steps N] [--step S] [--stage 1|2] [--data-path PATH]` (from a checkout also
 `python -m cfjax.experiments.evaluate ...`).
 
-Loads the run's planner (`cfjax.load_planner`: stage II if trained, else stage I; the best
-checkpoint by validation PDMS unless --step), plans every scene of the split with the JAX
-PDM score and writes <RUN_DIR>/evaluate/<split>[_ddimN][_stepS].{json,md}: PDMS and its
-sub-scores, the extended columns where the data set has the semantic facts, and on the
-twin split the decision accuracy per fact. Nothing is trained and the run folder's own
+Loads the run's planner (`cfjax.load_planner`: stage II if trained, else stage I, or the
+--stage asked for; the best checkpoint by validation PDMS unless --step), plans every scene
+of the split with the JAX PDM score and writes
+<RUN_DIR>/evaluate/<split>[_stageN][_ddimN][_stepS].{json,md}: PDMS and its sub-scores,
+the extended columns where the data set has the semantic facts, and on the twin split the
+decision accuracy per fact. Nothing is trained and the run folder's own
 eval.* are left alone. Exit code 2 for a bad run folder, data set or option (one line).
 """
 
@@ -35,6 +36,8 @@ class EvaluateArgs:
     """DDIM steps when planning; 0: the run's own (--model.ddim-steps)."""
     step: int = -1
     """Checkpoint step to load; -1: the best by validation PDMS, else the newest."""
+    stage: int = 0
+    """Stage to load: 1 (Chain + scorer) or 2 (with the Flow); 0: the newest trained."""
     data_path: str = ""
     """Data set folder; empty: the run's own (--data.path in its config.json)."""
     batch_size: int = 0
@@ -47,13 +50,15 @@ def evaluate_run(args: EvaluateArgs) -> dict:
     from cfjax.training import pipeline as P
     from cfjax.training.config import DataSetError
 
+    if args.stage not in (0, 1, 2):
+        raise ValueError(f"--stage: got {args.stage!r}, wanted 1, 2 or 0 (the newest)")
     for name, low in (("num_scenes", 0), ("ddim_steps", 0), ("step", -1), ("batch_size", 0)):
         value = getattr(args, name)
         if not isinstance(value, int) or isinstance(value, bool) or value < low:
             flag = "--" + name.replace("_", "-")
             raise ValueError(f"{flag}: got {value!r}, wanted an integer >= {low}")
     step = None if args.step < 0 else args.step
-    graphdef, state, config = P.load_planner(args.run_dir, step)
+    graphdef, state, config = P.load_planner(args.run_dir, step, args.stage or None)
     # synthetic=False: evaluation reads a data set, it never generates one
     data = dataclasses.replace(
         config.data, path=args.data_path or config.data.path, synthetic=False
@@ -76,7 +81,8 @@ def evaluate_run(args: EvaluateArgs) -> dict:
         for_data, model=model, eval=dataclasses.replace(config.eval, batch_size=batch)
     )
     result = ev.evaluate_model(run, graphdef, state, n, desc=args.split, split=args.split)
-    name = args.split + (f"_ddim{steps}" if args.ddim_steps else "")
+    name = args.split + (f"_stage{args.stage}" if args.stage else "")
+    name += f"_ddim{steps}" if args.ddim_steps else ""
     name += f"_step{step}" if step is not None else ""
     folder = pathlib.Path(args.run_dir) / "evaluate"
     table = ev.write_report(folder, {config.name: result.summary}, name=name)

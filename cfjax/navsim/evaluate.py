@@ -12,8 +12,11 @@ constant-velocity baseline instead (keep |v| and heading for 4 s), no run needed
 Writes into DIR (default RUN_DIR/navsim/<split>[_ddimN]):
     predictions.npz     `cfjax.navsim.predictions` format: token (N,), poses (N, 8, 3) f32
                         in the frame-3 rear-axle frame, meta (method, run, steps, data set)
-    cfjax_scores.npz    per token: nc, dac, ddc, ttc, ep, comfort, pdms, progress_raw [m]
-                        (float64 copies of float32 results) and near_reach (bool)
+    cfjax_scores.npz    per token, named as navsim's PDMResults: no_at_fault_collisions,
+                        drivable_area_compliance, driving_direction_compliance,
+                        time_to_collision_within_bound, ego_progress, comfort, score;
+                        progress_raw [m] (float64 copies of float32 results), near_reach
+                        (bool); failed_token, skipped_token, meta
     cfjax_scores.md     N, scored, failed and skipped tokens, the mean of every sub-score
 
 Scoring follows navsim's `pdm_score` path: each chosen trajectory is interpolated on navsim's
@@ -25,6 +28,18 @@ poses are printed and listed in the report, and the means cover the scored token
 with their count. near_reach marks a plan with a pose within 50 m of the pack's reach box
 edge: map objects / agents outside the box were dropped, so such a score may differ from
 navsim's.
+
+Known difference: nuPlan's TTC arccos quirk (`cfjax.metrics.PDMConfig.nan_relative_angle`).
+navsim computes an agent's relative angle in float64 global (UTM) coordinates; for an agent
+exactly on the ego's heading line the dot product can round to 1.0000000000000002, arccos is
+NaN and the agent is ignored (TTC 1). Whether that rounding happens depends on the float64
+global values themselves, down to pose changes below 1e-5 m, and the packed set does not hold
+them (its geometry is float32 in the frame-3 ego frame, and it stores no global origin), so
+this path cannot reproduce it: here the angle is a plain 0 degrees and TTC is 0. On the
+bridge fixture, token `728010d2db6b8af6`: navsim's TTC is 0 for the fixture's constant-
+velocity candidate and 1 for this module's constant-velocity poses (< 1e-5 m from it); this
+module gives 0 for both (NC is 0 there, so the PDMS agrees). `cfjax.navsim.crosscheck` scores
+the exported float64 global caches and reproduces both; read such TTC mismatches with it.
 """
 
 from __future__ import annotations
@@ -43,6 +58,11 @@ import numpy as np
 from cfjax.data.schema import DataError, decode_token
 
 SUBSCORES = ("pdms", "nc", "dac", "ddc", "ttc", "ep", "comfort")
+# cfjax PDMResult field -> navsim v1.1 `PDMResults` field (the CSV column), the names
+# cfjax_scores.npz uses so `navsim_bridge/compare_scores.py` reads it as navsim's own.
+NAVSIM_NAMES = {"nc": "no_at_fault_collisions", "dac": "drivable_area_compliance",
+                "ddc": "driving_direction_compliance", "ttc": "time_to_collision_within_bound",
+                "ep": "ego_progress", "comfort": "comfort", "pdms": "score"}  # fmt: skip
 REACH_MARGIN = 50.0  # m: a pose this close to the reach box edge is flagged near_reach
 
 
@@ -101,7 +121,7 @@ def evaluate_packed(
     "split", "manifest"}; N counts the scored tokens.
     """
     from cfjax.data.loader import PadConfig, make_iterator
-    from cfjax.data.navsim import read_packed_manifest
+    from cfjax.data.navsim import read_packed_manifest, split_info
     from cfjax.training.evaluate import _plan_jit, constant_velocity
 
     data = str(data)
@@ -122,7 +142,7 @@ def evaluate_packed(
     it = make_iterator(os.path.join(data, split), size, pad=pad, shuffle=False, num_epochs=1,
                        drop_remainder=False, on_bad_scene="skip")  # fmt: skip
     skipped = {t: "failed in the pack (see the packed set's failures.jsonl)"
-               for t in nav["failed_tokens"]}  # fmt: skip
+               for t in split_info(manifest, split)["failed_tokens"]}  # fmt: skip
     for why in it.skipped_scenes:
         skipped[f"scene-{len(skipped)}"] = f"skipped by the loader: {why}"
     reach = float(nav["reach_m"])
@@ -186,7 +206,8 @@ def write_outputs(result: dict, out: str | os.PathLike, meta: dict, title: str) 
     write_predictions(out / "predictions.npz", result["token"], result["poses"], meta=meta)
     arrays = {"token": result["token"].astype("<U16"),
               "near_reach": result["near_reach"].astype(bool),
-              **{n: result[n].astype(np.float64) for n in (*SUBSCORES, "progress_raw")},
+              **{NAVSIM_NAMES[n]: result[n].astype(np.float64) for n in SUBSCORES},
+              "progress_raw": result["progress_raw"].astype(np.float64),
               "failed_token": np.array(sorted(result["failed"]), dtype="<U64"),
               "skipped_token": np.array(sorted(result["skipped"]), dtype="<U64"),
               "meta": np.asarray(json.dumps(meta, sort_keys=True))}  # fmt: skip
@@ -250,7 +271,8 @@ def main(argv=None) -> int:
         result = evaluate_packed(args.data, planner, steps, args.batch_size, args.split,
                                  args.times)  # fmt: skip
         meta.update(split=result["split"],
-                    tokens_sha256=result["manifest"]["navsim"]["tokens_sha256"])  # fmt: skip
+                    tokens_sha256=result["manifest"]["navsim"]["splits"][result["split"]][
+                        "tokens_sha256"])  # fmt: skip
         out = args.out or os.path.join(args.run_dir, "navsim", result["split"] + (
             f"_ddim{args.ddim_steps}" if args.ddim_steps else ""))  # fmt: skip
         title = f"cfjax PDM score of {meta['method']} on {result['split']} ({args.data})"

@@ -22,7 +22,7 @@ from collections.abc import Callable
 import jax
 from flax import nnx
 
-from cfjax.data.loader import make_iterator
+from cfjax.data.loader import make_iterator, pad_config
 from cfjax.models import chainflow as cf
 from cfjax.training import checkpoints as ck
 from cfjax.training import evaluate as ev
@@ -187,6 +187,7 @@ def check_dataset(config: RunConfig, manifest: dict) -> None:
             )
     if not manifest.get("bev_channels"):
         raise DataSetError(f"{path / 'manifest.json'} lists no bev_channels")
+    check_vlm_states(config, manifest, path)
     for_dataset(config.model, manifest)  # the encoder's patch size must divide the raster
     n = eval_scene_count(e.num_scenes, e.batch_size, scenes["test"])
     if n != e.num_scenes:
@@ -194,6 +195,23 @@ def check_dataset(config: RunConfig, manifest: dict) -> None:
             f"evaluating {n} test scenes, not --eval.num-scenes {e.num_scenes} (whole batches "
             f"of --eval.batch-size {e.batch_size}, {scenes['test']} test scenes)",
             stacklevel=2,
+        )
+
+
+def check_vlm_states(config: RunConfig, manifest: dict, path: pathlib.Path) -> None:
+    """A set without VLM states (a packed NAVSIM set records navsim.vlm_length 0) trains a
+    Flow only when it reads the BEV scene tokens: with "vlm" / "bev+vlm" every VLM token
+    would be padding."""
+    nav = manifest.get("navsim")
+    if not isinstance(nav, dict) or int(nav.get("vlm_length", 1)) > 0:
+        return
+    model = config.model
+    if model.use_flow and config.train.stage2_steps > 0 and model.flow_context != "bev":
+        raise DataSetError(
+            f"{path / 'manifest.json'} holds no VLM states (navsim.vlm_length 0), but the "
+            f"Flow reads them (--model.flow-context {model.flow_context}); pass "
+            "--model.flow-context bev, or --train.stage2-steps 0 / --model.use-flow False "
+            "for a stage-I planner"
         )
 
 
@@ -240,7 +258,7 @@ def _stage_spec(
             str(pathlib.Path(config.data.path) / "train"), t.batch_size // count,
             seed=t.seed + stage, shard_index=process, shard_count=count,
             num_threads=config.data.num_threads, on_bad_scene=config.data.on_bad_scene,
-            withhold_vlm=config.data.withhold_vlm,
+            withhold_vlm=config.data.withhold_vlm, pad=pad_config(manifest or {}),
         )  # fmt: skip
 
     def validate(graphdef, params, frozen):
@@ -386,7 +404,7 @@ def train_and_evaluate(config: RunConfig) -> dict:
 
 
 def load_planner(
-    run_dir: str | pathlib.Path, step: int | None = None
+    run_dir: str | pathlib.Path, step: int | None = None, stage: int | None = None
 ) -> tuple[nnx.GraphDef, nnx.State, RunConfig]:
     """The trained planner of a run folder: (graphdef, state, config), ready for
     `cfjax.models.chainflow.plan(graphdef, state, batch)`.
@@ -394,7 +412,9 @@ def load_planner(
     run_dir: a folder `train_and_evaluate` wrote (config.json, stage1/, stage2/). The
     newest stage with a checkpoint is loaded: stage II (Chain + Flow + scorer) if there is
     one, else stage I (no Flow). step: that stage's checkpoint step; None: the best by
-    validation PDMS, else the newest. config: the run's RunConfig, its `model` the
+    validation PDMS, else the newest. stage: 1 or 2 loads that stage instead of the newest
+    (stage I of a run that has a stage II: its Chain and scorer alone). config: the run's
+    RunConfig, its `model` the
     ChainFlowConfig of the loaded parameters (built for the run's data set; `use_flow`
     False for a stage-I planner). The state is placed on the first local device. Needs no
     data set.
@@ -412,7 +432,16 @@ def load_planner(
         config = config_from_dict(json.loads(path.read_text()))
     except (ValueError, TypeError) as err:
         raise ValueError(f"{path} does not hold a RunConfig of this cfjax ({err})") from err
+    if stage not in (None, 1, 2):
+        raise ValueError(f"load_planner: stage {stage!r}, wanted 1, 2 or None (the newest)")
     stages = [s for s in (2, 1) if _checkpoint_steps(run_dir / f"stage{s}" / "checkpoints")]
+    if stage is not None and stage not in stages:
+        raise FileNotFoundError(
+            f"{run_dir / f'stage{stage}' / 'checkpoints'} holds no checkpoint (the run has "
+            f"{[f'stage{s}' for s in stages] or 'none'})"
+        )
+    if stage is not None:
+        stages = [stage]
     if not stages:
         raise FileNotFoundError(
             f"{run_dir} has no checkpoint in stage1/checkpoints or stage2/checkpoints; train "

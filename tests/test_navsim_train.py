@@ -1,0 +1,142 @@
+"""`experiments.train paper` on a packed NAVSIM set (the bridge fixture, train + test splits),
+then `python -m cfjax.navsim.evaluate RUN_DIR --data OUT --split test`.
+
+The fixture has no camera images and no VLM states, so the `paper` config's code path runs on
+the BEV raster with a tiny model (the flags below) and `--model.flow-context bev`; stage I
+and stage II train with online PDM targets. It is compile-bound: one module-level run is
+shared by the tests that read its outputs.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import FIXTURES
+from navsim_staging import fixture_scenes, write_staging
+
+from cfjax.data import navsim as NP
+from cfjax.data.loader import dataset_padding, pad_config
+from cfjax.navsim import evaluate as E
+from cfjax.navsim.predictions import read_predictions
+
+ROOT = FIXTURES / "navsim_bridge"
+TEST = ["3d681aeeab99f225", "ade5a924cec24c2e", "101c8efa367382aa", "bc9717180ae5c13d",
+        "728010d2db6b8af6", "8ad306de3a856ad2", "8e58ae95483fa564", "bed62b09053a7a40"]  # fmt: skip
+# The paper config's every part at the least cost: a 4 x 4-patch ViT of width 32 on the
+# 64-pixel raster, d_model 16, 4 modes, one layer / block each, 2 DDIM steps.
+TINY = (
+    "--model.encoder.patch-size 16 --model.encoder.width 32 --model.encoder.depth 1 "
+    "--model.encoder.num-heads 2 --model.encoder.num-registers 1 "
+    "--model.encoder.num-scene-tokens 4 --model.encoder.d-model 16 --model.encoder.lora-rank 2 "
+    "--model.no-encoder-pretrained --model.chain.d-model 16 --model.chain.d-ffn 32 "
+    "--model.chain.num-heads 2 --model.chain.num-modes 4 --model.chain.num-refiner-layers 1 "
+    "--model.chain.refiner-num-heads 1 --model.flow.d-model 16 --model.flow.num-heads 2 "
+    "--model.flow.d-ffn 32 --model.flow.num-blocks 1 --model.flow.vlm-dim 16 "
+    "--model.scorer.d-model 16 --model.scorer.d-ffn 32 --model.scorer.num-heads 1 "
+    "--model.scorer.num-layers 1 --model.scorer.vlm-dim 16 --model.ddim-steps 2"
+).split()
+RUN = ("--train.stage1-steps 2 --train.stage2-steps 2 --train.batch-size 4 --train.log-every 1 "
+       "--train.checkpoint-every 2 --eval.batch-size 4 --eval.num-scenes 8 "
+       "--eval.num-pictures 0").split()  # fmt: skip
+
+pytestmark = pytest.mark.skipif(not (ROOT / "logs").is_dir(), reason=f"fixture {ROOT} absent")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """The fixture packed as one set: 35 train scenes, then the 8 TEST scenes --add'ed."""
+    base = tmp_path_factory.mktemp("navsim_train")
+    train = sorted(set(fixture_scenes(ROOT)) - set(TEST))
+    write_staging(ROOT, base / "st_train", tokens=train)
+    write_staging(ROOT, base / "st_test", tokens=TEST)
+    out = base / "packed"
+    assert NP.main(["pack", str(base / "st_train"), str(out), "--split", "train"]) == 0
+    assert NP.main(["pack", str(base / "st_test"), str(out), "--split", "test", "--add"]) == 0
+    return base, out
+
+
+def _args(out, workdir, *extra) -> list[str]:
+    return ["paper", "--data.path", str(out), "--workdir", str(workdir), *TINY, *RUN, *extra]
+
+
+def test_the_trainer_checks_a_packed_set(dataset, tmp_path):
+    """What `prepare` refuses before step 1, naming the option to pass."""
+    from cfjax.experiments.train import parse
+    from cfjax.training import pipeline
+    from cfjax.training.config import DataSetError, for_dataset
+
+    _, out = dataset
+    manifest = json.loads((out / "manifest.json").read_text())
+    # paper's VLM width (1536) is not the pack's (64): the message gives the flag and value.
+    config = parse(_args(out, tmp_path / "a", "--model.flow-context", "bev"))
+    with pytest.raises(DataSetError, match="--data.vlm-dim 64"):
+        pipeline.check_dataset(config, manifest)
+    # No VLM states: a Flow that reads them is refused, naming --model.flow-context bev.
+    config = parse(_args(out, tmp_path / "b", "--data.vlm-dim", "64"))
+    with pytest.raises(DataSetError, match="--model.flow-context bev"):
+        pipeline.check_dataset(config, manifest)
+    # ... a stage-I planner needs none.
+    config = parse(_args(out, tmp_path / "c", "--data.vlm-dim", "64", "--train.stage2-steps",
+                         "0"))  # fmt: skip
+    pipeline.check_dataset(config, manifest)
+    config = parse(_args(out, tmp_path / "d", "--data.vlm-dim", "64", "--model.flow-context",
+                         "bev"))  # fmt: skip
+    pipeline.check_dataset(config, manifest)
+    model = for_dataset(config.model, manifest)
+    assert model.encoder.image_size == (64, 64) and model.encoder.in_channels == 8
+    # The loader's padding is the set's (maxima over both splits), VLM length 1.
+    pad = dataset_padding(str(out / "train"))  # what every loader call pads to (pad=None)
+    assert (pad.polygons, pad.vertices, pad.centerline, pad.agents, pad.vlm_length) == (
+        *(manifest["navsim"]["padding"][k] for k in NP.SIZE_FIELDS),
+        1,
+    )
+    assert pad_config({"splits": {}}) == type(pad)()  # synthetic sets: defaults
+
+
+@pytest.fixture(scope="module")
+def trained(dataset):
+    """`experiments.train paper` on the packed set, both stages, online PDM targets."""
+    from cfjax.experiments.train import main  # what `python -m experiments.train` runs
+
+    base, out = dataset
+    run_dir = base / "run"
+    rc = main(_args(out, run_dir, "--data.vlm-dim", "64", "--model.flow-context", "bev"))
+    assert rc == 0
+    return base, out, run_dir
+
+
+def test_paper_trains_both_stages_on_the_packed_set(trained):
+    _, _, run_dir = trained
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["name"] == "paper" and config["train"]["online_pdm_targets"]
+    assert config["model"]["flow_context"] == "bev"
+    for stage in ("stage1", "stage2"):
+        lines = (run_dir / stage / "metrics.jsonl").read_text().splitlines()
+        rows = [json.loads(x) for x in lines]
+        steps = [r for r in rows if "loss" in r]
+        assert [r["step"] for r in steps] == [1, 2], stage
+        assert all(np.isfinite(r["loss"]) for r in steps), stage
+        assert (run_dir / stage / "checkpoints" / "2").is_dir(), stage
+    summary = json.loads((run_dir / "eval.json").read_text())["paper"]
+    assert 0.0 <= summary["pdms"] <= 1.0
+
+
+def test_evaluate_the_run_on_the_test_split(trained, capsys):
+    _, out, run_dir = trained
+    dest = run_dir / "navsim_test"
+    rc = E.main([str(run_dir), "--data", str(out), "--split", "test", "--out", str(dest),
+                 "--batch-size", "8"])  # fmt: skip
+    printed = capsys.readouterr().out
+    assert rc == 0 and "N = 8 tokens, 8 scored" in printed and "0 failed, 0 skipped" in printed
+    pred = read_predictions(dest / "predictions.npz", expected_tokens=TEST)
+    assert pred["meta"]["method"] == "paper" and pred["meta"]["ddim_steps"] == 2
+    assert pred["meta"]["split"] == "test"
+    assert pred["meta"]["tokens_sha256"] == NP.token_list_sha256(TEST)
+    with np.load(dest / "cfjax_scores.npz") as z:
+        for name in E.NAVSIM_NAMES.values():
+            assert ((z[name] >= 0) & (z[name] <= 1)).all(), name
+    # Several splits: evaluate needs --split.
+    assert E.main([str(run_dir), "--data", str(out), "--out", str(dest)]) == 2
+    assert "pass --split" in capsys.readouterr().err
