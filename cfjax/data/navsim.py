@@ -302,16 +302,10 @@ def _edges(mask: np.ndarray, cfg, rings: list[np.ndarray]) -> None:
     """Set the pixels every edge of `rings` passes through (sampled at half a pixel)."""
     if not rings:
         return
+    from cfjax.world.bev import draw_segments
+
     a = np.concatenate(rings)
-    b = np.concatenate([np.roll(r, -1, axis=0) for r in rings])
-    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=-1) / (cfg.resolution / 2)), 1).astype(int)
-    idx = np.repeat(np.arange(len(a)), n)
-    u = (np.arange(idx.size) - np.repeat(np.cumsum(n) - n, n)) / n[idx]
-    p = a[idx] + u[:, None] * (b[idx] - a[idx])
-    i = np.floor(cfg.size - (p[:, 0] + cfg.behind) / cfg.resolution).astype(int)
-    j = np.floor(cfg.size / 2 - p[:, 1] / cfg.resolution).astype(int)
-    ok = (i >= 0) & (i < cfg.size) & (j >= 0) & (j < cfg.size)
-    mask[i[ok], j[ok]] = True
+    draw_segments(mask, cfg, a, np.concatenate([np.roll(r, -1, axis=0) for r in rings]))
 
 
 # --------------------------------------------------------------------------- one record

@@ -81,7 +81,6 @@ def _outline(mask: np.ndarray, cfg: BevConfig, rings: list[np.ndarray]) -> None:
     """Set the pixels that the side boundaries of lane rings pass through."""
     if not rings:
         return
-    step = cfg.resolution / 2
     a = np.concatenate(rings)
     b = np.concatenate([np.roll(r, -1, axis=0) for r in rings])
     # Lane rings are left boundary forward, right boundary backward: skip the two end caps
@@ -89,8 +88,13 @@ def _outline(mask: np.ndarray, cfg: BevConfig, rings: list[np.ndarray]) -> None:
     side = np.concatenate(
         [(np.arange(len(r)) != len(r) // 2 - 1) & (np.arange(len(r)) != len(r) - 1) for r in rings]
     )
-    a, b = a[side], b[side]
-    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=-1) / step).astype(int), 1)
+    draw_segments(mask, cfg, a[side], b[side])
+
+
+def draw_segments(mask: np.ndarray, cfg: BevConfig, a: np.ndarray, b: np.ndarray) -> None:
+    """Set the pixels of `mask` (H, W) that the segments a[k] -> b[k] ((M, 2) each, ego frame,
+    m) pass through, sampled every half pixel; points off the raster are dropped."""
+    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=-1) / (cfg.resolution / 2)).astype(int), 1)
     idx = np.repeat(np.arange(len(a)), n)
     u = (np.arange(idx.size) - np.repeat(np.cumsum(n) - n, n)) / n[idx]
     p = a[idx] + u[:, None] * (b[idx] - a[idx])
