@@ -119,23 +119,10 @@ class PackError(DataError):
 
 
 def _check_arrays(rec: dict, spec: dict, path: str, token: str, what: str) -> None:
-    sizes: dict[str, int] = {}
-    for name, (kind, shape) in spec.items():
-        if name not in rec:
-            raise PackError(path, token, name, f"absent ({what}; a partial export? re-export "
-                            "the scene)")  # fmt: skip
-        arr = rec[name]
-        ok = arr.dtype.kind == kind or (kind == "i" and arr.dtype.kind == "u")
-        ok = ok or (arr.size == 0 and arr.ndim == len(shape))  # empty: any dtype
-        if not ok or arr.ndim != len(shape):
-            raise PackError(path, token, name, f"dtype {arr.dtype} shape {arr.shape}, wanted "
-                            f"kind {kind!r} shape {shape}")  # fmt: skip
-        for n, s in zip(arr.shape, shape):
-            if (n != s) if isinstance(s, int) else (sizes.setdefault(s, n) != n):
-                raise PackError(path, token, name, f"shape {arr.shape}, wanted {shape} with "
-                                f"{sizes}")  # fmt: skip
-        if kind == "f" and not np.all(np.isfinite(arr)):
-            raise PackError(path, token, name, "non-finite values")
+    from cfjax.navsim.metric_cache import check_arrays
+
+    check_arrays(rec, spec, PackError, path, token, f"{what}; a partial export? re-export the "
+                 "scene", empty_any_dtype=True)  # fmt: skip
 
 
 def check_scene(rec: dict, path: str, token: str) -> dict:

@@ -76,27 +76,40 @@ def load_metric_cache(path: str | os.PathLike, token: str | None = None) -> dict
     return check_metric_cache(mc, path, want, expect_token=token is not None)
 
 
+def check_arrays(
+    arrays: dict, spec: dict, error: type[DataError], path: str, token: str, absent: str,
+    empty_any_dtype: bool = False,
+) -> dict[str, int]:  # fmt: skip
+    """Check `arrays` against `spec` {name: (dtype kind, shape)} (shape entries are ints or
+    per-scene size symbols that must agree across arrays; kind "i" accepts unsigned too) and
+    that float arrays are finite; returns the symbols' sizes. Raises `error(path, token, name,
+    why)`; `absent` says why a missing array may be missing. empty_any_dtype: an empty array
+    of the right rank passes whatever its dtype (numpy writes empty string lists as float)."""
+    sizes: dict[str, int] = {}
+    for name, (kind, shape) in spec.items():
+        if name not in arrays:
+            raise error(path, token, name, f"absent ({absent})")
+        arr = arrays[name]
+        ok = arr.dtype.kind == kind or (kind == "i" and arr.dtype.kind == "u")
+        ok = ok or (empty_any_dtype and arr.size == 0 and arr.ndim == len(shape))
+        if not ok or arr.ndim != len(shape):
+            raise error(path, token, name, f"dtype {arr.dtype} shape {arr.shape}, wanted "
+                        f"kind {kind!r} shape {shape}")  # fmt: skip
+        for n, s in zip(arr.shape, shape):
+            if (n != s) if isinstance(s, int) else (sizes.setdefault(s, n) != n):
+                raise error(path, token, name, f"shape {arr.shape}, wanted {shape} with {sizes}")
+        if kind == "f" and not np.all(np.isfinite(arr)):
+            raise error(path, token, name, "non-finite values")
+    return sizes
+
+
 def check_metric_cache(
     mc: dict, path: str = "<memory>", want: str = "?", expect_token: bool = True
 ) -> dict[str, np.ndarray]:
     """Check a metric cache's arrays (e.g. one scene of an exporter staging shard) against
     `REQUIRED` and their consistency; returns them. want: the expected token."""
-    sizes: dict[str, int] = {}
-    for name, (kind, shape) in REQUIRED.items():
-        if name not in mc:
-            raise MetricCacheError(path, want, name, "absent (a partial or non-v1.1 cache "
-                                   "export; re-export the scene)")  # fmt: skip
-        arr = mc[name]
-        ok_kind = arr.dtype.kind == kind or (kind == "i" and arr.dtype.kind == "u")
-        if not ok_kind or arr.ndim != len(shape):
-            raise MetricCacheError(path, want, name, f"dtype {arr.dtype} shape {arr.shape}, "
-                                   f"wanted kind {kind!r} shape {shape}")  # fmt: skip
-        for n, spec in zip(arr.shape, shape):
-            if (n != spec) if isinstance(spec, int) else (sizes.setdefault(spec, n) != n):
-                raise MetricCacheError(path, want, name, f"shape {arr.shape}, wanted {shape} "
-                                       f"with {sizes}")  # fmt: skip
-        if kind == "f" and not np.all(np.isfinite(arr)):
-            raise MetricCacheError(path, want, name, "non-finite values")
+    sizes = check_arrays(mc, REQUIRED, MetricCacheError, path, want,
+                         "a partial or non-v1.1 cache export; re-export the scene")  # fmt: skip
     got = str(mc["token"])
     if expect_token and got != want:
         raise MetricCacheError(path, want, "token", f"the file holds token {got!r}")
