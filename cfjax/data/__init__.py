@@ -3,13 +3,17 @@
 - schema: `FIELDS`, `SCHEMA_VERSION`, `validate_record` and the `DataError` family.
 - shards: `write_shard`, `ShardReader` (indexed records with per-field CRC32).
 - loader: `SceneSource`, `make_dataset`, `make_iterator`, `pad_scene`, `PadConfig`,
-  `batch_spec`, `to_pdm_scene`, `read_manifest` (a data set's manifest, checked).
+  `dataset_padding` (a data set's own padding), `batch_spec`, `to_pdm_scene`, `read_manifest`
+  (a data set's manifest, checked).
+- navsim: `python -m cfjax.data.navsim pack` (NAVSIM staging -> a data set with the `navsim`
+  field group).
 """
 
 from cfjax.data.loader import (
     PadConfig,
     SceneSource,
     batch_spec,
+    dataset_padding,
     make_dataset,
     make_iterator,
     pad_scene,
@@ -34,6 +38,7 @@ from cfjax.data.shards import ShardReader, write_shard
 
 __all__ = [
     "PadConfig",
+    "dataset_padding",
     "SceneSource",
     "batch_spec",
     "make_dataset",
