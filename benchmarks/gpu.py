@@ -155,8 +155,9 @@ def pdm_row(sizes: Sizes, repeats: int) -> dict:
     from cfjax.metrics.pdm import pdm_score
 
     scene, cands, _, _ = pdm_bench.world_batch(sizes.pdm_scenes, sizes.pdm_candidates, seed=0)
-    row = pdm_bench.time_score(pdm_score, scene, cands, repeats)
-    row.pop("pdms")
+    row = pdm_bench.time_scores({"pdm_score": pdm_score}, scene, cands, repeats)["pdm_score"]
+    row.pop("pdms", None)
+    row.pop("fields", None)  # per-candidate arrays: not for the JSON
     row.update(
         scenes=sizes.pdm_scenes, candidates=sizes.pdm_candidates,
         memory_peak_mib=common.memory_peak_mib(),

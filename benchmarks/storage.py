@@ -220,7 +220,7 @@ def _group_schema(group: str):
     """The .cfs writer and reader take their field list from module globals; point them at
     a group's fields (the NAVSIM groups vlm / cam are not in schema v1)."""
     fields = GROUP_FIELDS[group]
-    return mock.patch.multiple(shards, FIELDS=fields, FIELD_BY_NAME={f.name: f for f in fields})
+    return mock.patch.multiple(shards, FIELDS=fields, ALL_FIELDS={f.name: f for f in fields})
 
 
 # ---------------------------------------------------------------------------------------------
