@@ -47,7 +47,7 @@ from cfjax.metrics.comfort import comfort_score
 from cfjax.metrics.config import PDMConfig
 from cfjax.metrics.geometry import project_onto_polyline
 from cfjax.metrics.scene import DRIVABLE_LAYERS, LANE_LAYERS, PDMScene  # noqa: F401
-from cfjax.metrics.tracker import simulate_trajectory
+from cfjax.metrics.tracker import simulate_trajectory, track_proposal
 from cfjax.validation import annotated_fields, check_arrays
 
 # The names the single-module layout had, kept importable from here.
@@ -212,6 +212,7 @@ def check_pdm_inputs(
     candidates: Float[Array, "B K 8 3"],
     knot_times: Real[Array, "B 9"] | None = None,
     query_times: Real[Array, "B 41"] | None = None,
+    reference_states: Float[Array, "B 41 11"] | None = None,
 ) -> None:
     """`pdm_score`'s input checks: dtypes and shapes (B shared), then the scene's values.
 
@@ -227,7 +228,11 @@ def check_pdm_inputs(
         fields["knot_times"] = (knot_times, Real[Array, "B 9"])
     if query_times is not None:
         fields["query_times"] = (query_times, Real[Array, "B 41"])
-    check_arrays("pdm_score", fields, finite=[f"scenes.{n}" for n in _SCENE_FLOAT_FIELDS])
+    finite = [f"scenes.{n}" for n in _SCENE_FLOAT_FIELDS]
+    if reference_states is not None:
+        fields["reference_states"] = (reference_states, Float[Array, "B 41 11"])
+        finite.append("reference_states")
+    check_arrays("pdm_score", fields, finite=finite)
     scenes.validate()
 
 
@@ -238,6 +243,7 @@ def pdm_score(
     query_times: Real[Array, "B 41"] | None = None,
     config: PDMConfig = PDMConfig(),
     check: bool = True,
+    reference_states: Float[Array, "B 41 11"] | None = None,
 ) -> PDMResult:
     """NAVSIM v1.1 PDM score of K candidates per scene, (B, K) everywhere.
 
@@ -250,19 +256,29 @@ def pdm_score(
     check: run `check_pdm_inputs` first (dtypes and shapes at trace time; the scene's values
     too when the inputs are concrete, i.e. outside jit); False skips it. Jit with
     `jax.jit(pdm_score, static_argnames=("config", "check"))`; all shapes are static.
+    reference_states: PDM-Closed's own 41 states (0 .. 4 s at 0.1 s, the scene's frame), as
+    a NAVSIM metric cache stores them; given, they are tracked as navsim tracks its proposal
+    0, instead of simulating `scenes.reference_poses` (8 poses, which move the reference's
+    progress, and so every candidate's EP, by ~1e-4).
     """
     if candidates.ndim != 4 or candidates.shape[-2:] != (8, 3):
         raise ValueError(f"pdm_score: candidates must be (B, K, 8, 3), got {candidates.shape}")
     if check:
-        check_pdm_inputs(scenes, candidates, knot_times, query_times)
+        check_pdm_inputs(scenes, candidates, knot_times, query_times, reference_states)
     valid = jnp.all(jnp.isfinite(candidates), axis=(-2, -1)) & _scene_finite(scenes)[:, None]
+    if reference_states is not None:
+        valid &= jnp.all(jnp.isfinite(reference_states), axis=(-2, -1))[:, None]
     candidates = jnp.where(valid[..., None, None], candidates, 0.0)
-    poses = jnp.concatenate([scenes.reference_poses[:, None], candidates], axis=1)
     init = scenes.initial_state[:, None]
     kt = None if knot_times is None else knot_times[:, None]
     qt = None if query_times is None else query_times[:, None]
-    all_states = simulate_trajectory(init, poses, kt, qt, config.tracker)
-    return pdm_score_states(scenes, all_states[:, 1:], all_states[:, 0], valid, config)
+    if reference_states is None:
+        poses = jnp.concatenate([scenes.reference_poses[:, None], candidates], axis=1)
+        all_states = simulate_trajectory(init, poses, kt, qt, config.tracker)
+        return pdm_score_states(scenes, all_states[:, 1:], all_states[:, 0], valid, config)
+    states = simulate_trajectory(init, candidates, kt, qt, config.tracker)
+    reference, _ = track_proposal(scenes.initial_state, reference_states, config.tracker)
+    return pdm_score_states(scenes, states, reference, valid, config)
 
 
 def recentre(scene: PDMScene) -> tuple[PDMScene, Float[Array, "... 3"]]:

@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from cfjax.metrics import PDMConfig, pdm_score_states, simulate_trajectory, track_proposal
+from cfjax.metrics import PDMConfig, pdm_score
 from cfjax.navsim.metric_cache import (
     MetricCacheError,
     load_metric_cache,
@@ -70,12 +70,8 @@ def score_global(scene, poses, knot_us, query_us, reference_states, config=PDMCo
 
     The reference (B, 41, 11) is tracked as navsim tracks its proposal 0; each candidate is
     interpolated on the knot (B, 9) / query (B, 41) times [us] and tracked."""
-    init = scene.initial_state
-    reference, _ = track_proposal(init, reference_states, config.tracker)
-    states = simulate_trajectory(
-        init[:, None], poses, knot_us[:, None], query_us[:, None], config.tracker
-    )
-    return pdm_score_states(scene, states, reference, config=config)
+    return pdm_score(scene, poses, knot_us, query_us, config, check=False,
+                     reference_states=reference_states)  # fmt: skip
 
 
 def score_caches(

@@ -60,8 +60,12 @@ def constant_velocity(ego_status: Float[Array, "B 11"], dt: float = 0.5, num_pos
 
 
 @jax.jit
-def _score_one(scenes: PDMScene, trajectories: Float[Array, "B 8 3"]) -> dict[str, Array]:
-    result = pdm_score(scenes, trajectories[:, None])
+def _score_one(
+    scenes: PDMScene,
+    trajectories: Float[Array, "B 8 3"],
+    reference_states: Float[Array, "B 41 11"] | None = None,
+) -> dict[str, Array]:
+    result = pdm_score(scenes, trajectories[:, None], reference_states=reference_states)
     return {name: getattr(result, name)[:, 0] for name in SUBSCORES}
 
 
@@ -78,8 +82,11 @@ def score_trajectories(
 ) -> dict[str, np.ndarray]:
     """Every sub-score (B,) of one chosen trajectory per scene; with a `batch` that carries
     the semantic facts (traffic_light, stop_distance, closed_exit, centerline,
-    centerline_mask), also the extended score's TLC, CRC and extended PDMS (B,)."""
-    out = _score_one(scenes, trajectories)
+    centerline_mask), also the extended score's TLC, CRC and extended PDMS (B,). A `batch`
+    with PDM-Closed's 41 stored `reference_states` (a packed NAVSIM set) scores EP against
+    them, as navsim does, instead of simulating the 8 reference poses."""
+    ref = None if batch is None or "reference_states" not in batch else batch["reference_states"]
+    out = _score_one(scenes, trajectories, None if ref is None else jnp.asarray(ref))
     if batch is not None and all(k in batch for k in _EXTENDED_KEYS):
         facts = {k: jnp.asarray(batch[k]) for k in _EXTENDED_KEYS}
         out = {**out, **_extended_one(out["pdms"], trajectories, facts)}

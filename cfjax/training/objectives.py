@@ -26,8 +26,13 @@ from cfjax.models.chainflow import ChainFlow
 
 
 def pdm_targets(batch: dict, candidates: Float[Array, "B K P 3"]) -> Float[Array, "B K 7"]:
-    """[nc, dac, ep, ttc, comfort, ddc, 0] of every candidate (the release's column order)."""
-    result = pdm_score(to_pdm_scene(batch), jax.lax.stop_gradient(candidates))
+    """[nc, dac, ep, ttc, comfort, ddc, 0] of every candidate (the release's column order).
+
+    A batch that carries PDM-Closed's 41 stored reference states (a packed NAVSIM set's
+    `reference_states` (B, 41, 11)) scores EP against them, as navsim does; a synthetic-world
+    batch has only the 8 reference poses, which are simulated like a candidate."""
+    result = pdm_score(to_pdm_scene(batch), jax.lax.stop_gradient(candidates),
+                       reference_states=batch.get("reference_states"))  # fmt: skip
     cols = [result.nc, result.dac, result.ep, result.ttc, result.comfort, result.ddc]
     return jnp.stack(cols + [jnp.zeros_like(result.nc)], -1)
 
