@@ -1,7 +1,8 @@
 """Export NAVSIM v1.1 scenes to version-neutral staging npz files (runs in the navsim env).
 
     python navsim_bridge/export.py --logs $OPENSCENE_DATA_ROOT/navsim_logs/test \
-        --metric-cache $NAVSIM_EXP_ROOT/metric_cache --split navtest --out STAGING
+        --metric-cache $NAVSIM_EXP_ROOT/metric_cache --split navtest --out STAGING \
+        [--vlm-cache VLM_CACHE] [--sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/test]
 
 Environment: the one `setup_env.sh` builds (Python 3.11, numpy 1.23.5, navsim v1.1 and
 nuplan-devkit on the path). cfjax reads the output with numpy >= 2 (`allow_pickle=False`).
@@ -21,17 +22,37 @@ named `{i:05d}/<name>`:
   `history_tokens` (H,) of frames 0..3, each box in its own frame's ego frame;
 - with `--metric-cache`, the metric cache in cfjax's metric-cache layout (global frame,
   float64, every ring of every map object): `ego_state`, `trajectory_states`, `drivable_*`,
-  `route_lane_ids`, `centerline_*`, `observation_*`, `unique_objects_*`.
+  `route_lane_ids`, `centerline_*`, `observation_*`, `unique_objects_*`;
+- with `--vlm-cache DIR` (group "vlm"; needs torch, the release's files are pickles of torch
+  tensors), from `DIR/<log_name>/<token>/internvl_feature.gz`: `vlm_hidden_bf16` uint16
+  (L, D) (bf16 bits of `last_hidden_state`), `vlm_pad_rows` int32 (), `vlm_command_one_hot`
+  float32 (4,), `vlm_status_feature` float32 (8,);
+- with `--sensor-blobs DIR` (group "cam"), frame 3's cameras [CAM_F0, CAM_B0, CAM_L0, CAM_R0]
+  from `DIR/<cams[ch]["data_path"]>`: `camera_jpeg` uint8 (NJ,) (the original files,
+  concatenated), `camera_jpeg_size` int32 (4,), `camera_intrinsics` float32 (4, 3, 3),
+  `camera_sensor2lidar` float32 (4, 4, 4).
+`staging_inputs.py` (numpy only) defines and builds the two optional groups' arrays.
+
+Sizes per scene of the optional groups: "vlm" 2 L D bytes = 8.6 MB for the official
+(2800, 1536); "cam" the 4 original JPEGs, ~1 MB for 1920 x 1080 (an estimate). A 256-scene
+shard with both is ~2.5 GB on disk. A shard is streamed into its zip one scene at a time, so
+the exporter holds one scene's arrays, not a shard's (a smaller --shard-size gives smaller
+files, not less memory).
+
 A shard is written to a temporary name and renamed, so a file that exists is complete; a rerun
-skips shards whose file loads and lists the expected tokens. A scene that fails at a stage is
-left out of its shard and appended to `OUT/failures.jsonl` (token, stage, error, traceback);
-the run prints N, the exported and the failed count, and `OUT/manifest.json` records the
-commits, the split, the SHA-256 of the token list, the shards and every failed token.
+skips shards whose file loads, has this exporter version, lists the expected tokens and holds
+every group now requested (a shard written without `--vlm-cache` is redone when it is given).
+A scene that fails at a stage (log, metric_cache, vlm, camera) is left out of its shard and
+appended to `OUT/failures.jsonl` (token, stage, file, field, error, traceback); the run prints
+N, the exported and the failed count, and `OUT/manifest.json` records the commits, the split,
+the SHA-256 of the token list, the optional groups, the VLM (L, D), the shards and every
+failed token.
 """
 
 from __future__ import annotations
 
 import argparse
+import gzip
 import hashlib
 import json
 import lzma
@@ -40,18 +61,24 @@ import pickle
 import sys
 import time
 import traceback
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
-EXPORTER_VERSION = 1
-STAGES = ("log", "metric_cache")
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # staging_inputs.py sits beside this
+import staging_inputs as SI  # noqa: E402
+
+# 2: optional groups "vlm" / "cam", per-shard `groups`, shards streamed scene by scene.
+EXPORTER_VERSION = 2
+STAGES = ("log", "metric_cache", "vlm", "camera")
+OPTIONAL_GROUPS = ("vlm", "cam")
+VLM_KEYS = {"history_trajectory": (4, 3), "high_command_one_hot": (4,),
+            "last_hidden_state": None, "status_feature": (8,)}  # fmt: skip
 
 
-class ExportError(Exception):
-    def __init__(self, token: str, stage: str, file: str, why: str):
-        self.token, self.stage, self.file = token, stage, file
-        super().__init__(f"{file}: token {token}, stage {stage}: {why}")
+class ExportError(SI.InputError):
+    """A per-token failure: file, token, stage (and field) it concerns."""
 
 
 # --------------------------------------------------------------------------- log stage
@@ -239,57 +266,184 @@ def export_metric_cache(token: str, path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+# --------------------------------------------------------------------------- vlm stage
+
+
+def vlm_path(root: Path, log_name: str, token: str) -> Path:
+    return root / log_name / token / "internvl_feature.gz"
+
+
+def require_torch() -> None:
+    """torch is needed only to unpickle the release's VLM files (torch tensors)."""
+    try:
+        import torch  # noqa: F401
+    except ImportError as e:
+        raise SystemExit(
+            f"--vlm-cache needs the package 'torch' (the release's internvl_feature.gz files "
+            f"are pickles of torch tensors), and it is not importable here ({e}): install the "
+            f"CPU wheel (pip install torch==2.13.0+cpu, or BRIDGE_VLM=1 bash "
+            f"navsim_bridge/setup_env.sh)"
+        ) from e
+
+
+def read_vlm(token: str, path: Path) -> dict[str, np.ndarray]:
+    """The release's feature dict of one scene as numpy arrays (bf16 / f16 widened to f32)."""
+    import torch
+
+    if not path.exists():
+        raise ExportError(token, "vlm", str(path), "no internvl_feature.gz for this token",
+                          "internvl_feature.gz")  # fmt: skip
+    try:
+        # gzip (level 1) pickle of {name: torch.Tensor}, as the release's caching writes it
+        with gzip.open(path, "rb") as fh:
+            d = pickle.load(fh)
+    except Exception as e:  # noqa: BLE001 - truncated gzip, bad pickle, CUDA tensors, ...
+        raise ExportError(token, "vlm", str(path), f"unreadable ({e!r})") from e
+    if not isinstance(d, dict):
+        raise ExportError(token, "vlm", str(path), f"holds a {type(d).__name__}, not a dict")
+    out = {}
+    for key, shape in VLM_KEYS.items():
+        if key not in d:
+            raise ExportError(token, "vlm", str(path), f"no key {key!r} (has {sorted(d)})", key)
+        v = d[key]
+        if isinstance(v, torch.Tensor):
+            v = v.detach().cpu()
+            if v.dtype in (torch.bfloat16, torch.float16):
+                v = v.float()  # exact; the bf16 bits then equal the stored ones
+            v = v.numpy()
+        v = np.asarray(v)
+        if shape is not None and v.shape != shape:
+            raise ExportError(token, "vlm", str(path), f"shape {v.shape}, expected {shape}", key)
+        out[key] = v
+    return out
+
+
 # --------------------------------------------------------------------------- shards
 
 
-def shard_ok(path: Path, tokens: list[str]) -> bool:
-    """A staging shard that exists, loads and lists exactly the expected tokens (+ failed)."""
+def requested_groups(args) -> list[str]:
+    """The data groups a run writes: "log" always, then those its options ask for."""
+    return (["log"] + ["metric_cache"] * (args.metric_cache is not None)
+            + ["vlm"] * (args.vlm_cache is not None)
+            + ["cam"] * (args.sensor_blobs is not None))  # fmt: skip
+
+
+def shard_ok(path: Path, tokens: list[str], groups: list[str]) -> bool:
+    """A staging shard that exists, loads, has this exporter version, lists exactly the
+    expected tokens (+ failed) and holds every group in `groups` (it may hold more)."""
     try:
         with np.load(path, allow_pickle=False) as z:
             got = [str(t) for t in z["tokens"]] + [str(t) for t in z["failed_tokens"]]
-    except (OSError, ValueError, KeyError):
+            version = int(z["exporter_version"])
+            have = {str(g) for g in z["groups"]}
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
         return False
-    return sorted(got) == sorted(tokens)
+    return version == EXPORTER_VERSION and sorted(got) == sorted(tokens) and set(groups) <= have
+
+
+class ShardWriter:
+    """An npz file (the layout `np.savez` writes: uncompressed zip of .npy members), written
+    one array at a time so that only the current scene is in memory; atomic (tmp + rename)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
+        self.zip = zipfile.ZipFile(self.tmp, "w", zipfile.ZIP_STORED, allowZip64=True)
+
+    def add(self, name: str, value: np.ndarray) -> None:
+        # a fixed member time: the same inputs give the same file bytes
+        info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+        with self.zip.open(info, "w", force_zip64=True) as fh:
+            np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
+
+    def commit(self) -> None:
+        self.zip.close()
+        os.replace(self.tmp, self.path)
+
+    def abort(self) -> None:
+        self.zip.close()
+        self.tmp.unlink(missing_ok=True)
+
+
+def export_scene(token: str, frames: list[dict], args, stage: list[str]) -> dict:
+    """All arrays of one scene; `stage[0]` tracks the stage being run (for failures)."""
+    log_file = str(args.logs / f"{frames[3].get('log_name', '?')}.pkl")
+    stage[0] = "log"
+    rec = export_log(token, frames, log_file)
+    if args.metric_cache is not None:
+        stage[0] = "metric_cache"
+        path = metric_cache_path(args.metric_cache, str(rec["log_name"]), token)
+        mc = export_metric_cache(token, path)
+        if int(mc["cache_time_us"]) != int(rec["timestamp_us"]):
+            why = (f"cache time {int(mc['cache_time_us'])} us != log frame-3 time "
+                   f"{int(rec['timestamp_us'])} us")  # fmt: skip
+            raise ExportError(token, stage[0], str(path), why, "ego_state.time_point")
+        rec.update(mc)
+    if args.vlm_cache is not None:
+        stage[0] = "vlm"
+        path = vlm_path(args.vlm_cache, str(rec["log_name"]), token)
+        rec.update(SI.staging_inputs(token, vlm=read_vlm(token, path), vlm_file=str(path),
+                                     vlm_dim=args.vlm_dim))  # fmt: skip
+    if args.sensor_blobs is not None:
+        stage[0] = "camera"
+        rec.update(SI.staging_inputs(token, frames[3].get("cams"), args.sensor_blobs,
+                                     log_file=log_file))  # fmt: skip
+    stage[0] = "write"
+    bad = [n for n, v in rec.items() if np.asarray(v).dtype.hasobject]
+    if bad:  # the reader loads with allow_pickle=False
+        raise ExportError(token, "write", log_file, f"object arrays {bad}")
+    return rec
+
+
+def shard_entry(path, tokens, failed, resumed, groups, shapes) -> dict:
+    """The manifest's record of one shard; shapes: the (L, D) of its VLM states."""
+    return {"shard": path.name, "tokens": len(tokens), "failed": failed, "resumed": resumed,
+            "groups": list(groups),
+            "vlm_hidden_shapes": sorted({tuple(int(n) for n in s) for s in shapes})}  # fmt: skip
 
 
 def export_shard(k: int, tokens: list[str], scenes: dict, args, failures) -> dict:
     path = args.out / f"shard_{k:05d}.npz"
-    if shard_ok(path, tokens):
+    groups = requested_groups(args)
+    if shard_ok(path, tokens, groups):
         with np.load(path, allow_pickle=False) as z:
             failed = [str(t) for t in z["failed_tokens"]]
-        return {"shard": path.name, "tokens": len(tokens), "failed": failed, "resumed": True}
-    arrays, ok, failed = {}, [], []
-    for token in tokens:
-        frames = scenes[token]
-        log_file = str(args.logs / f"{frames[3].get('log_name', '?')}.pkl")
-        stage = "log"
-        try:
-            rec = export_log(token, frames, log_file)
-            if args.metric_cache is not None:
-                stage = "metric_cache"
-                mc = export_metric_cache(
-                    token, metric_cache_path(args.metric_cache, str(rec["log_name"]), token)
-                )
-                if int(mc["cache_time_us"]) != int(rec["timestamp_us"]):
-                    why = (f"cache time {int(mc['cache_time_us'])} us != log frame-3 time "
-                           f"{int(rec['timestamp_us'])} us")  # fmt: skip
-                    raise ExportError(token, stage, "-", why)
-                rec.update(mc)
-        except Exception as e:  # noqa: BLE001 - every failure is logged with its stage
-            failed.append(token)
-            failures.write(json.dumps({"token": token, "stage": stage, "shard": path.name,
-                                       "error": str(e), "traceback": traceback.format_exc()})
-                           + "\n")  # fmt: skip
-            failures.flush()
-            continue
-        i = len(ok)
-        ok.append(token)
-        arrays.update({f"{i:05d}/{name}": v for name, v in rec.items()})
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
-    np.savez(tmp, tokens=np.array(ok, dtype=str), failed_tokens=np.array(failed, dtype=str),
-             exporter_version=np.array(EXPORTER_VERSION), **arrays)  # fmt: skip
-    os.replace(tmp, path)
-    return {"shard": path.name, "tokens": len(tokens), "failed": failed, "resumed": False}
+            have = [str(g) for g in z["groups"]]
+            shapes = z["vlm_hidden_shapes"] if "vlm" in have else np.zeros((0, 2), np.int64)
+        return shard_entry(path, tokens, failed, True, have, shapes)
+    writer = ShardWriter(path)
+    ok, failed, shapes = [], [], []
+    try:
+        for token in tokens:
+            stage = ["log"]
+            try:
+                rec = export_scene(token, scenes[token], args, stage)
+            except Exception as e:  # noqa: BLE001 - every failure is logged with its stage
+                failed.append(token)
+                failures.write(json.dumps({
+                    "token": token, "stage": getattr(e, "stage", stage[0]), "shard": path.name,
+                    "file": getattr(e, "file", None), "field": getattr(e, "field", None),
+                    "error": str(e), "traceback": traceback.format_exc()}) + "\n")  # fmt: skip
+                failures.flush()
+                continue
+            i = len(ok)
+            ok.append(token)
+            if "vlm_hidden_bf16" in rec:
+                shapes.append(rec["vlm_hidden_bf16"].shape)
+            for name, v in rec.items():
+                writer.add(f"{i:05d}/{name}", v)
+            del rec  # the shard holds one scene at a time
+        writer.add("tokens", np.array(ok, dtype=str))
+        writer.add("failed_tokens", np.array(failed, dtype=str))
+        writer.add("exporter_version", np.array(EXPORTER_VERSION))
+        writer.add("groups", np.array(groups, dtype=str))
+        if args.vlm_cache is not None:  # (n, 2) L, D per exported scene: the manifest's record
+            writer.add("vlm_hidden_shapes", np.array(shapes, np.int64).reshape(-1, 2))
+    except BaseException:
+        writer.abort()
+        raise
+    writer.commit()
+    return shard_entry(path, tokens, failed, False, groups, shapes)
 
 
 def source_commits() -> dict:
@@ -308,7 +462,21 @@ def main(argv=None) -> int:
     p.add_argument("--split", required=True, help="split name recorded in the manifest")
     p.add_argument("--out", type=Path, required=True, help="staging folder")
     p.add_argument("--shard-size", type=int, default=256)
+    p.add_argument("--vlm-cache", type=Path,
+                   help="the release's VLM cache: DIR/<log_name>/<token>/internvl_feature.gz "
+                   "(group 'vlm'; needs torch)")  # fmt: skip
+    p.add_argument("--vlm-dim", type=int, default=1536,
+                   help="the VLM hidden width D every file must have (default 1536)")  # fmt: skip
+    p.add_argument("--sensor-blobs", type=Path,
+                   help="sensor_blobs/<data_split> folder: frame 3's four cameras as JPEG files "
+                   "(group 'cam')")  # fmt: skip
     args = p.parse_args(argv)
+    if args.vlm_cache is not None:
+        require_torch()
+        if not args.vlm_cache.is_dir():
+            p.error(f"--vlm-cache {args.vlm_cache}: not a folder")
+    if args.sensor_blobs is not None and not args.sensor_blobs.is_dir():
+        p.error(f"--sensor-blobs {args.sensor_blobs}: not a folder")
     args.out.mkdir(parents=True, exist_ok=True)
     want = None
     if args.tokens:
@@ -324,6 +492,7 @@ def main(argv=None) -> int:
         shards = [export_shard(k, tokens[lo : lo + args.shard_size], scenes, args, failures)
                   for k, lo in enumerate(range(0, len(tokens), args.shard_size))]  # fmt: skip
     failed = sorted({t for s in shards for t in s["failed"]} | set(not_found))
+    vlm_shapes = sorted({tuple(s) for sh in shards for s in sh["vlm_hidden_shapes"]})
     manifest = {
         "exporter_version": EXPORTER_VERSION,
         "split": args.split,
@@ -335,6 +504,11 @@ def main(argv=None) -> int:
         "shards": shards,
         "failed_tokens": failed,
         "metric_cache": args.metric_cache is not None,
+        "groups": [g for g in OPTIONAL_GROUPS if g in requested_groups(args)],
+        "vlm_hidden_shape": list(vlm_shapes[0]) if len(vlm_shapes) == 1 else None,
+        "vlm_hidden_shapes": [list(s) for s in vlm_shapes],
+        "vlm_dim": args.vlm_dim if args.vlm_cache is not None else None,
+        "camera_order": list(SI.CAMERAS) if args.sensor_blobs is not None else None,
         "written_at_unix": time.time(),
     }
     tmp = args.out / "manifest.json.tmp"

@@ -10,6 +10,9 @@
 #             into a work tree beside the venv); default: cloned from GitHub
 # NUPLAN_SRC  a git clone of motional/nuplan-devkit; default: cloned from GitHub
 # PYTHON      the interpreter to build the venv from (default: python3.11)
+# BRIDGE_VLM  1: also install the optional "vlm" extra (torch, CPU), which only
+#             `export.py --vlm-cache` needs: the `# vlm:` lines of requirements.txt. Off a
+#             local wheel index, set TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu.
 #
 # Writes VENV/bridge_sources.json with the commits checked out; export.py copies it into
 # every manifest. Takes ~3-6 min of pip on 2 cores and ~1.5 GB.
@@ -40,6 +43,12 @@ checkout nuplan-devkit "${nuplan_src:-https://github.com/motional/nuplan-devkit.
 "$python" -m venv "$venv"
 "$venv/bin/python" -m pip install --quiet --upgrade pip
 "$venv/bin/python" -m pip install --quiet -r "$here/requirements.txt"
+if [ "${BRIDGE_VLM:-0}" = 1 ]; then
+    mapfile -t vlm_pkgs < <(sed -n 's/^# vlm: *//p' "$here/requirements.txt")
+    "$venv/bin/python" -m pip install --quiet ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} \
+        "${vlm_pkgs[@]}"
+    "$venv/bin/python" -c 'import torch; print("navsim bridge env: torch", torch.__version__)'
+fi
 # Source trees on the path (their own requirement pins would pull numpy / hydra versions
 # that do not run on 3.11): a .pth file, no setup.py run.
 site="$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"

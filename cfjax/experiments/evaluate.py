@@ -1,14 +1,19 @@
 """Evaluate a trained run folder: `cfjax-evaluate RUN_DIR [--split test] [--num-scenes N]
-[--ddim-steps N] [--step S] [--stage 1|2] [--data-path PATH]` (from a checkout also
+[--ddim-steps N] [--step S] [--stage 1|2] [--data-path PATH]
+[--vlm-states own|shuffled|withheld]` (from a checkout also
 `python -m cfjax.experiments.evaluate ...`).
 
 Loads the run's planner (`cfjax.load_planner`: stage II if trained, else stage I, or the
 --stage asked for; the best checkpoint by validation PDMS unless --step), plans every scene
 of the split with the JAX PDM score and writes
-<RUN_DIR>/evaluate/<split>[_stageN][_ddimN][_stepS].{json,md}: PDMS and its sub-scores,
-the extended columns where the data set has the semantic facts, and on the twin split the
-decision accuracy per fact. Nothing is trained and the run folder's own
-eval.* are left alone. Exit code 2 for a bad run folder, data set or option (one line).
+<RUN_DIR>/evaluate/<split>[_stageN][_vlm_MODE][_ddimN][_stepS].{json,md}: PDMS and its
+sub-scores, the extended columns where the data set has the semantic facts, and on the twin
+split the decision accuracy per fact. Nothing is trained and the run folder's own eval.* are
+left alone. Exit code 2 for a bad run folder, data set or option (one line).
+
+--vlm-states shuffled / withheld plan every scene with another scene's VLM states, or none:
+a VLM-reading planner that scores the same as with its own states does not use what they
+say about its scene.
 """
 
 from __future__ import annotations
@@ -42,6 +47,10 @@ class EvaluateArgs:
     """Data set folder; empty: the run's own (--data.path in its config.json)."""
     batch_size: int = 0
     """Scenes per batch; 0: the run's --eval.batch-size (at most the split's size)."""
+    vlm_states: str = "own"
+    """VLM states each scene plans with: own; shuffled (another scene's, a fixed random
+    permutation over the evaluated scenes) or withheld (none): probes of whether a
+    VLM-reading planner uses its own scene's states."""
 
 
 def evaluate_run(args: EvaluateArgs) -> dict:
@@ -57,6 +66,8 @@ def evaluate_run(args: EvaluateArgs) -> dict:
         if not isinstance(value, int) or isinstance(value, bool) or value < low:
             flag = "--" + name.replace("_", "-")
             raise ValueError(f"{flag}: got {value!r}, wanted an integer >= {low}")
+    if args.vlm_states not in ev.VLM_PROBES:
+        raise ValueError(f"--vlm-states: got {args.vlm_states!r}, wanted one of {ev.VLM_PROBES}")
     step = None if args.step < 0 else args.step
     graphdef, state, config = P.load_planner(args.run_dir, step, args.stage or None)
     # synthetic=False: evaluation reads a data set, it never generates one
@@ -80,8 +91,10 @@ def evaluate_run(args: EvaluateArgs) -> dict:
     run = dataclasses.replace(
         for_data, model=model, eval=dataclasses.replace(config.eval, batch_size=batch)
     )
-    result = ev.evaluate_model(run, graphdef, state, n, desc=args.split, split=args.split)
+    result = ev.evaluate_model(run, graphdef, state, n, desc=args.split, split=args.split,
+                               vlm_states=args.vlm_states)  # fmt: skip
     name = args.split + (f"_stage{args.stage}" if args.stage else "")
+    name += f"_vlm_{args.vlm_states}" if args.vlm_states != "own" else ""
     name += f"_ddim{steps}" if args.ddim_steps else ""
     name += f"_step{step}" if step is not None else ""
     folder = pathlib.Path(args.run_dir) / "evaluate"

@@ -160,6 +160,42 @@ def test_batches(config: RunConfig, num_scenes: int, split: str = "test") -> Ite
         yield batch
 
 
+VLM_PROBES = ("own", "shuffled", "withheld")
+_VLM_KEYS = ("vlm_hidden", "vlm_mask", "vlm_length")
+
+
+def probe_vlm_states(batches: list[dict], mode: str = "own", seed: int = 0) -> list[dict]:
+    """The batches with each scene's VLM states (vlm_hidden, vlm_mask, vlm_length) replaced,
+    to ask whether a VLM-reading planner uses what its own scene's states say:
+
+    own       unchanged;
+    shuffled  another scene's states: a random permutation over all scenes of `batches`
+              (seeded), which moves every scene when there are two or more;
+    withheld  none: zeros, every token masked, length 0 (as `--data.withhold-vlm`).
+
+    A planner whose PDMS is the same with its own and with shuffled or withheld states does
+    not use the scene-specific content of the states."""
+    if mode not in VLM_PROBES:
+        raise ValueError(f"--vlm-states: {mode!r}, wanted one of {VLM_PROBES}")
+    if mode == "own" or not batches:
+        return batches
+    if mode == "withheld":
+        return [{**b, **{k: np.zeros_like(np.asarray(b[k])) for k in _VLM_KEYS}}
+                for b in batches]  # fmt: skip
+    stacked = {k: np.concatenate([np.asarray(b[k]) for b in batches]) for k in _VLM_KEYS}
+    n = len(stacked["vlm_length"])
+    # A cyclic shift of a random order: a permutation with no fixed point (n >= 2).
+    order = np.random.default_rng(seed).permutation(n)
+    perm = np.empty(n, np.int64)
+    perm[order] = np.roll(order, 1)
+    out, lo = [], 0
+    for b in batches:
+        m = len(np.asarray(b["vlm_length"]))
+        out.append({**b, **{k: v[perm[lo : lo + m]] for k, v in stacked.items()}})
+        lo += m
+    return out
+
+
 @functools.partial(jax.jit, static_argnums=(0, 3))
 def _plan_jit(graphdef, state, batch, num_steps):
     from cfjax.models import chainflow as cf
@@ -214,15 +250,17 @@ def evaluate_model(
     keep_examples: int = 0,
     desc: str = "eval",
     split: str = "test",
+    vlm_states: str = "own",
 ) -> Evaluation:
     """PDMS and sub-scores of `plan` (with `num_steps` DDIM steps, default
     `config.model.ddim_steps`) over the first `num_scenes` scenes of `split`, plus up to
     `keep_examples` planned scenes to draw. On a data set with the semantic facts the
     extended columns are scored too; on the twin split, each plan's decision
-    (`cfjax.world.semantics.decision_correct`)."""
+    (`cfjax.world.semantics.decision_correct`). vlm_states: "own", or the probes
+    "shuffled" / "withheld" of `probe_vlm_states`."""
     num_steps = num_steps or config.model.ddim_steps
     scores, ids, examples = [], [], []
-    batches = list(test_batches(config, num_scenes, split))
+    batches = probe_vlm_states(list(test_batches(config, num_scenes, split)), vlm_states)
     for batch in tqdm(batches, desc=desc, leave=False, disable=jax.process_index() != 0):
         dev = _planning_batch(batch)
         out = _plan_jit(graphdef, state, dev, num_steps)
