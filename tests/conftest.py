@@ -77,9 +77,18 @@ def _rank_promotion():
         yield
 
 
-# Files whose tests take longest (measured, `--durations`): the real-model SIGKILL /
-# 2-process and 8-device runs, and the notebooks.
-LONGEST = ("test_real_training.py", "test_real_multidevice.py", "test_notebooks.py")
+# Files whose tests take longest, longest first (summed `--durations` of a full loaded run,
+# 2026-12-16, in seconds): the packed-set training (~1,050), the real-model 8-device run
+# (~900), the SIGKILL / 2-process runs (~870), the main job (~650), the bf16 train steps and
+# the notebooks (~400 each), the PDM cull equivalences (~330), the oracle (~290) and the
+# reduced GPU benchmark (~260). Under `--dist loadfile` each xdist worker takes the next file
+# when it is free, so sorting by length (longest first) keeps one long file from starting
+# last and ending the run on one worker while the other idles.
+LONGEST = (
+    "test_navsim_train.py", "test_real_multidevice.py", "test_real_training.py",
+    "test_main_job.py", "test_bf16.py", "test_notebooks.py", "test_pdm_score.py",
+    "test_pdm_oracle.py", "test_gpu_bench.py",
+)  # fmt: skip
 
 
 def pytest_collection_modifyitems(config, items):

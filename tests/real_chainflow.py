@@ -99,12 +99,14 @@ def stage_spec(
     return spec
 
 
-def train_both_stages(config: RunConfig, manifest: dict, run_dir: pathlib.Path, mesh=None):
+def train_both_stages(
+    config: RunConfig, manifest: dict, run_dir: pathlib.Path, mesh=None, validate: bool = True
+):
     """Stage I then stage II from stage I, as `pipeline.train_stages` chains them; only
-    stage II validates (one `plan` compilation)."""
+    stage II validates (one `plan` and one PDM-score compilation), and only if `validate`."""
     spec1 = stage_spec(config, manifest, 1, validate=False)
     one = loop.run_stage(spec1, run_dir / "stage1", mesh=mesh)
-    spec2 = stage_spec(config, manifest, 2, init_params=C.stage_two_init(one))
+    spec2 = stage_spec(config, manifest, 2, init_params=C.stage_two_init(one), validate=validate)
     two = loop.run_stage(spec2, run_dir / "stage2", mesh=mesh)
     return one, two
 

@@ -1,21 +1,32 @@
 """benchmarks/gpu.py runs end to end at reduced size on CPU, so the GPU script cannot rot
-between the sessions that have a GPU."""
+between the sessions that have a GPU.
+
+The script's process compiles at XLA backend optimisation level 0 (the notebook kernels'
+flags): this test checks that every row runs and is written, not how fast it runs or the
+exact numbers it computes, and compiling the train step (the PDM score inside it) is most
+of its time.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 from tests import procs
 from tests.conftest import REPO
 
+FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+
 
 def test_gpu_benchmark_runs_reduced_on_cpu(tmp_path):
     out = tmp_path / "gpu.json"
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {FLAGS}".strip())
     log = procs.run(
         "gpu benchmark (--reduced)",
         [sys.executable, str(REPO / "benchmarks" / "gpu.py"), "--reduced", "--out", str(out)],
         timeout=1800,
+        env=env,
         cwd=str(REPO),
     )
     result = json.loads(out.read_text())

@@ -7,7 +7,9 @@ Stage I trains the encoder's LoRA weights, the Chain and the scorer with online 
 `loop.run_stage` on the library's stage specs for the tiny model and world of
 `real_chainflow.py`, in two worker processes run side by side (one per mesh; 2 cores).
 Like the other real-model tests, the workers compile at XLA backend optimisation level 0
-(both meshes alike) to halve the compile time.
+(both meshes alike) to halve the compile time; only the 8-device run validates stage II,
+and the workers write checkpoints without orbax's per-device replica slicing (why: the
+worker's docstring).
 The workers get their 8 fake devices from their own XLA_FLAGS, so this test needs no
 8-device pytest process: it runs in the main `pytest -q` (beside other tests under xdist)
 rather than in `make test`'s `-m multidevice` process, which holds the in-process mesh tests.
@@ -78,3 +80,7 @@ def test_real_chainflow_eight_devices_equal_one_device(tmp_path):
     assert int(eight[1]["trainable_fsdp_split"]) >= 1
     for z in one:
         assert int(z["frozen_fsdp_split"]) == int(z["trainable_fsdp_split"]) == 0
+    # Only the 8-device run validates (stage II, `plan` on fsdp-split parameters; see
+    # real_multidevice_worker.py): a PDMS came back.
+    assert 0.0 <= float(eight[1]["val_pdms"]) <= 1.0
+    assert np.isnan(eight[0]["val_pdms"]) and all(np.isnan(z["val_pdms"]) for z in one)
