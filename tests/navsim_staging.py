@@ -8,15 +8,22 @@ The log side reproduces what `export_log` computes with navsim's `Scene` (v1.1):
 ego2global quaternion; velocities / accelerations pass through float32 as navsim's
 `EgoStatus` stores them. `tests/test_navsim_pack.py` checks it against a staging set the real
 exporter wrote, when one is around.
+
+`groups` adds the shard groups of `navsim_bridge/staging_inputs.py` with stand-in values:
+`vlm` random bf16 states (L, D) whose first `vlm_pad_rows` rows repeat row 0 (as a left pad
+does), with the cache's command / status check values taken from the log; `cam` four small
+real JPEG files (Pillow, seeded per token and view) with plausible intrinsics.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import pickle
 from pathlib import Path
 
+import ml_dtypes
 import numpy as np
 
 # Arrays of the fixture's metric-cache npz that are fixture labels or the log's business.
@@ -90,6 +97,57 @@ def scene_arrays(root: Path, token: str, frames: list[dict]) -> dict[str, np.nda
     return rec
 
 
+VLM_SHAPE = (40, 24)  # (L, D) of the stand-in VLM states
+JPEG_SIZE = (96, 54)  # (W, H) of the stand-in camera files (16:9, as the 1920 x 1080 originals)
+
+
+def _seed(token: str, salt: str) -> int:
+    return int.from_bytes(hashlib.sha256(f"{salt}/{token}".encode()).digest()[:8], "little")
+
+
+def vlm_arrays(token: str, rec: dict, shape=VLM_SHAPE) -> dict[str, np.ndarray]:
+    """Stand-in `vlm` group arrays of one scene (staging_inputs.py's names and dtypes)."""
+    rng = np.random.default_rng(_seed(token, "vlm"))
+    hidden = rng.normal(size=shape).astype(ml_dtypes.bfloat16)
+    pad = int(rng.integers(0, shape[0] // 4))
+    hidden[:pad] = hidden[0]
+    cmd = rec["driving_command"][3].astype(np.float32)
+    status = np.concatenate([cmd, rec["ego_velocity"][3], rec["ego_acceleration"][3]])
+    return {"vlm_hidden_bf16": hidden.view(np.uint16),
+            "vlm_pad_rows": np.array(pad, np.int32), "vlm_command_one_hot": cmd,
+            "vlm_status_feature": status.astype(np.float32)}  # fmt: skip
+
+
+def jpeg_bytes(token: str, view: int, size=JPEG_SIZE) -> bytes:
+    """A small real JPEG file: smooth colour gradients plus noise, seeded per token and view."""
+    from PIL import Image
+
+    rng = np.random.default_rng(_seed(token, f"cam{view}"))
+    w, h = size
+    y, x = np.mgrid[0:h, 0:w]
+    base = rng.uniform(0, 255, 3)[None, None] + 80 * np.sin(
+        x[..., None] / rng.uniform(4, 20, 3) + y[..., None] / rng.uniform(4, 20, 3)
+    )
+    img = np.clip(base + rng.normal(0, 20, (h, w, 3)), 0, 255).astype(np.uint8)
+    out = io.BytesIO()
+    Image.fromarray(img, "RGB").save(out, format="JPEG", quality=90)
+    return out.getvalue()
+
+
+def cam_arrays(token: str, size=JPEG_SIZE) -> dict[str, np.ndarray]:
+    """Stand-in `cam` group arrays of one scene: 4 JPEGs [CAM_F0, CAM_B0, CAM_L0, CAM_R0]."""
+    blobs = [jpeg_bytes(token, v, size) for v in range(4)]
+    w, h = size
+    k = np.array([[w / 2, 0, w / 2], [0, w / 2, h / 2], [0, 0, 1]], np.float32)
+    s2l = np.repeat(np.eye(4, dtype=np.float32)[None], 4, 0)
+    for v, yaw in enumerate((0.0, np.pi, np.pi / 2, -np.pi / 2)):
+        s2l[v, :2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        s2l[v, :3, 3] = [1.5, 0.0, 1.6]
+    return {"camera_jpeg": np.frombuffer(b"".join(blobs), np.uint8).copy(),
+            "camera_jpeg_size": np.array([len(b) for b in blobs], np.int32),
+            "camera_intrinsics": np.repeat(k[None], 4, 0), "camera_sensor2lidar": s2l}  # fmt: skip
+
+
 def fixture_scenes(root: Path, tokens: list[str] | None = None) -> dict[str, list[dict]]:
     """token -> the 14 frames of its log (frame 3's token), every fixture log."""
     out = {}
@@ -103,10 +161,12 @@ def fixture_scenes(root: Path, tokens: list[str] | None = None) -> dict[str, lis
 
 
 def write_staging(root: Path, out: Path, tokens: list[str] | None = None, shard_size: int = 16,
-                  edit=None) -> list[str]:  # fmt: skip
+                  edit=None, groups: tuple[str, ...] = ()) -> list[str]:  # fmt: skip
     """Write export.py-style staging shards of the fixture into `out`; returns the tokens.
 
-    edit(token, arrays) -> arrays: a hook to corrupt a scene for the bad-input tests."""
+    edit(token, arrays) -> arrays: a hook to corrupt a scene for the bad-input tests (it sees
+    the group arrays too). groups: shard groups to add ("vlm", "cam"), listed in the
+    manifest's "groups"."""
     out.mkdir(parents=True, exist_ok=True)
     scenes = fixture_scenes(root, tokens)
     order = sorted(scenes)
@@ -116,6 +176,10 @@ def write_staging(root: Path, out: Path, tokens: list[str] | None = None, shard_
         arrays = {}
         for i, t in enumerate(part):
             rec = scene_arrays(root, t, scenes[t])
+            if "vlm" in groups:
+                rec.update(vlm_arrays(t, rec))
+            if "cam" in groups:
+                rec.update(cam_arrays(t))
             if edit is not None:
                 rec = edit(t, rec)
             arrays.update({f"{i:05d}/{name}": v for name, v in rec.items()})
@@ -128,5 +192,7 @@ def write_staging(root: Path, out: Path, tokens: list[str] | None = None, shard_
                 "token_list_sha256": hashlib.sha256("\n".join(order).encode()).hexdigest(),
                 "shard_size": shard_size, "shards": shards, "failed_tokens": [],
                 "metric_cache": True, "written_by": "tests/navsim_staging.py"}  # fmt: skip
+    if groups:
+        manifest["groups"] = list(groups)
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return order

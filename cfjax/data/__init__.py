@@ -4,16 +4,21 @@
 - shards: `write_shard`, `ShardReader` (indexed records with per-field CRC32).
 - loader: `SceneSource`, `make_dataset`, `make_iterator`, `pad_scene`, `PadConfig`,
   `dataset_padding` (a data set's own padding), `batch_spec`, `to_pdm_scene`, `read_manifest`
-  (a data set's manifest, checked).
+  (a data set's manifest, checked), `SceneInputs` (which shard groups to
+  read: VLM states, cameras), `decode_view` / `decode_cameras` (the release's camera
+  preprocessing).
 - navsim: `python -m cfjax.data.navsim pack` (NAVSIM staging -> a data set with the `navsim`
   field group).
 """
 
 from cfjax.data.loader import (
     PadConfig,
+    SceneInputs,
     SceneSource,
     batch_spec,
     dataset_padding,
+    decode_cameras,
+    decode_view,
     make_dataset,
     make_iterator,
     pad_scene,
@@ -39,6 +44,9 @@ from cfjax.data.shards import ShardReader, write_shard
 __all__ = [
     "PadConfig",
     "dataset_padding",
+    "decode_cameras",
+    "decode_view",
+    "SceneInputs",
     "SceneSource",
     "batch_spec",
     "make_dataset",

@@ -14,6 +14,11 @@ with the other shards; scene ids must not repeat. A glob or a list of shard file
 hand-picked selection: no completeness check, but the same agreement checks (with the
 manifest of their data set when there is one).
 
+Shard groups (a packed NAVSIM set's `vlm/` and `cam/` folders beside a split's core shards)
+are read only when asked for (`SceneInputs`): the VLM
+states join as `vlm_hidden` (L, D) bfloat16, the cameras are decoded into `images`
+(4, H, W, 3) float32 (`decode_cameras`, the release's Pillow preprocessing).
+
 Bad data raises the `cfjax.data.schema.DataError` subclass that names file, scene and field;
 with `on_bad_scene="skip"` every record is checked when the source opens, bad ones are left
 out, counted in `source.num_skipped`, listed in `source.skipped` and reported through
@@ -23,13 +28,16 @@ out, counted in `source.num_skipped`, listed in `source.skipped` and reported th
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import glob
+import io
 import json
 import math
 import os
 import pathlib
+import threading
 import typing
 import warnings
 from typing import Literal
@@ -40,13 +48,16 @@ import ml_dtypes
 import numpy as np
 
 from cfjax.data.schema import (
+    CAMERA_VIEWS,
     SCHEMA_VERSION,
+    SHARD_GROUPS,
     DataError,
     FieldShapeError,
     IncompleteDatasetError,
     MismatchedShardError,
     NonFiniteError,
     SchemaVersionError,
+    decode_token,
 )
 from cfjax.data.shards import ShardReader
 from cfjax.metrics.scene import NUM_OBSERVATION_STEPS, PDMScene
@@ -129,6 +140,82 @@ def _first_difference(got: dict, want: dict) -> str | None:
     return None
 
 
+@dataclasses.dataclass(frozen=True)
+class SceneInputs:
+    """The optional inputs a loader reads besides the core shards.
+
+    vlm: read the `vlm/` shard group (the VLM hidden states): None reads it when the set has
+        one, False never (the batch then holds the core record's empty states: the padding
+        is one masked row), True requires it on a set that has shard groups.
+    cameras: (H, W) pixels: read the `cam/` group and give `images` float32 (4, H, W, 3)
+        per scene (`decode_cameras`); None: no cameras (the BEV raster only).
+    mask_vlm_pad: mark the `vlm_pad_rows` leading (tokenizer-pad) rows invalid in
+        `vlm_mask`; False (default) marks every stored row valid, as the release does.
+    """
+
+    vlm: bool | None = None
+    cameras: tuple[int, int] | None = None
+    mask_vlm_pad: bool = False
+
+    def __post_init__(self):
+        if self.cameras is not None:
+            h, w = self.cameras
+            if not (_positive_int(h) and _positive_int(w)):
+                raise ValueError(f"SceneInputs.cameras: {self.cameras!r}, wanted (H, W) >= 1")
+            object.__setattr__(self, "cameras", (int(h), int(w)))
+
+
+# ImageNet mean / std of the release's camera normalisation (torchvision's values), float32.
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+DECODE_THREADS = 4  # one per view: Pillow releases the GIL while decoding and resizing
+_POOL: concurrent.futures.ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _pool() -> concurrent.futures.ThreadPoolExecutor:
+    # Module-level and lazy: a source is pickled into grain workers, a pool cannot be.
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = concurrent.futures.ThreadPoolExecutor(DECODE_THREADS, "cfjax-jpeg")
+        return _POOL
+
+
+def decode_view(jpeg: bytes, size: tuple[int, int]) -> np.ndarray:
+    """One camera JPEG -> float32 (H, W, 3), size = (H, W): the release's preprocessing,
+    `PIL.Image.open(f).convert("RGB").resize((W, H))` (bicubic), then /255 and the ImageNet
+    mean / std, in float32. Raises what Pillow raises for a file it cannot decode."""
+    from PIL import Image
+
+    h, w = size
+    with Image.open(io.BytesIO(jpeg)) as img:
+        rgb = img.convert("RGB").resize((w, h), Image.Resampling.BICUBIC)
+        x = np.asarray(rgb, np.uint8).astype(np.float32)
+    return (x / np.float32(255.0) - IMAGENET_MEAN) / IMAGENET_STD
+
+
+def decode_cameras(rec: dict, size: tuple[int, int], file: str = "<record>",
+                   token: str = "?") -> np.ndarray:  # fmt: skip
+    """float32 (4, H, W, 3) images of a record's `camera_jpeg` (views in `CAMERA_VIEWS`
+    order, `decode_view` each, the 4 in parallel threads). A view that does not decode
+    raises DataError naming the file, the token and field camera_jpeg (with the view)."""
+    blob = np.asarray(rec["camera_jpeg"], np.uint8)
+    sizes = np.asarray(rec["camera_jpeg_size"], np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    views = [blob[starts[v] : starts[v + 1]].tobytes() for v in range(len(CAMERA_VIEWS))]
+    futures = [_pool().submit(decode_view, v, size) for v in views]
+    out = np.empty((len(views), *size, 3), np.float32)
+    for v, fut in enumerate(futures):
+        try:
+            out[v] = fut.result()
+        except Exception as err:  # noqa: BLE001 - Pillow raises OSError, ValueError, SyntaxError...
+            raise DataError(file, token, "camera_jpeg", f"view {v} ({CAMERA_VIEWS[v]}, "
+                            f"{sizes[v]} bytes) does not decode: {type(err).__name__}: "
+                            f"{err}") from None  # fmt: skip
+    return out
+
+
 class SceneSource:
     """grain random-access source over the scenes of several shard files.
 
@@ -138,14 +225,22 @@ class SceneSource:
         ones (and shards whose header cannot be read), count and report them.
     check: validate every record read against the schema and the data set's BEV size and
         VLM width (on by default; checksums are verified either way).
+    inputs: which shard groups to join (`SceneInputs`; None: `SceneInputs()`). A group
+        record is read from <split>/<group>/<core shard's name>, record i with core record
+        i; its token must be the core record's. Its fields replace or join the core
+        record's (`vlm_hidden` (L, D) replaces the empty core one); with `inputs.cameras`
+        the JPEGs are decoded into `images` (4, H, W, 3) float32 and the raw camera fields
+        dropped. `self.groups` lists the groups read.
     """
 
-    def __init__(self, path: str | list[str], on_bad_scene: BadScene = "raise", check: bool = True):
+    def __init__(self, path: str | list[str], on_bad_scene: BadScene = "raise", check: bool = True,
+                 inputs: SceneInputs | None = None):  # fmt: skip
         if on_bad_scene not in ("raise", "skip"):
             raise ValueError(
                 f"SceneSource: on_bad_scene must be 'raise' or 'skip', got {on_bad_scene!r}"
             )
         self.on_bad_scene, self.check = on_bad_scene, bool(check)
+        self.inputs = SceneInputs() if inputs is None else inputs
         files = shard_paths(path)
         self.skipped: list[str] = []
         self.num_skipped = 0
@@ -168,16 +263,20 @@ class SceneSource:
         self._check_agreement(whole)
         self.meta = self._meta()
         self.bev_size, self.bev_channels, self.vlm_dim = self._sizes()
+        self.groups = self._groups(root)
+        self.group_readers = [self._open_groups(reader) for reader in self.readers]
         index, total = [], self.num_skipped
         for r, reader in enumerate(self.readers):
             total += len(reader)
             if on_bad_scene == "raise":
                 reader.check_size()
+                for g in self.group_readers[r].values():
+                    g.check_size()
                 index.extend((r, i) for i in range(len(reader)))
                 continue
             for i in range(len(reader)):
                 try:
-                    self._check_record(reader.read(i), reader.path, reader.scene_ids[i])
+                    self._read(r, i, decode=False, validate=True)
                     index.append((r, i))
                 except DataError as err:
                     self.skipped.append(str(err))
@@ -190,6 +289,86 @@ class SceneSource:
                 stacklevel=2,
             )
         self.index = np.asarray(index, np.int64).reshape(-1, 2)
+
+    def _groups(self, root) -> tuple[str, ...]:
+        """The shard groups to read: those `self.inputs` asks for, in schema order."""
+        have = (self.manifest or {}).get("shard_groups", [])
+        have = [g for g in have if g in SHARD_GROUPS] if isinstance(have, list) else []
+        where = os.path.join(root, MANIFEST) if root else "<shard files>"
+        want = []
+        vlm = self.inputs.vlm
+        if vlm or (vlm is None and "vlm" in have):
+            if "vlm" not in have and have:
+                raise IncompleteDatasetError(where, "-", "shard_groups", f"the set has groups "
+                                             f"{have}, no 'vlm': it holds no VLM states; "
+                                             "repack with them")  # fmt: skip
+            if "vlm" in have:
+                want.append("vlm")
+        if self.inputs.cameras is not None:
+            if "cam" not in have:
+                raise IncompleteDatasetError(where, "-", "shard_groups", f"the set has groups "
+                                             f"{have}, no 'cam': it holds no camera images "
+                                             "(use the BEV input, --data.scene-input bev, or "
+                                             "repack with cameras)")  # fmt: skip
+            want.append("cam")
+        return tuple(g for g in SHARD_GROUPS if g in want)
+
+    def _open_groups(self, reader: ShardReader) -> dict[str, ShardReader]:
+        """{group: reader} of the group shards beside a core shard, checked to hold its
+        scenes in its order."""
+        out = {}
+        folder, name = os.path.split(reader.path)
+        for g in self.groups:
+            path = os.path.join(folder, g, name)
+            if not os.path.isfile(path):
+                raise IncompleteDatasetError(path, "all", f"{g}/", "missing: the set lists "
+                                             f"shard group {g!r} but this core shard ({name}) "
+                                             "has no group shard; repack the set or copy the "
+                                             "whole split folder")  # fmt: skip
+            other = ShardReader(path)
+            if other.core or other.groups != (g,):
+                raise MismatchedShardError(path, "all", "groups", f"a shard of groups "
+                                           f"{list(other.groups)} (core {other.core}), wanted "
+                                           f"shard group {g!r} alone")  # fmt: skip
+            if other.scene_ids != reader.scene_ids:
+                raise MismatchedShardError(path, "all", "scene_ids", f"{len(other)} records "
+                                           f"that are not the {len(reader)} scenes of "
+                                           f"{reader.path} in its order: a group shard of "
+                                           "another pack? Repack the set")  # fmt: skip
+            out[g] = other
+        return out
+
+    def _read(self, r: int, i: int, decode: bool = True, validate: bool | None = None) -> dict:
+        """Core record i of reader r joined with its group records; validate (None: `check`)
+        checks them against the schema and the set's sizes. decode False skips the camera
+        decode (the up-front pass of on_bad_scene="skip" checks the records, not the JPEG
+        pixels: a JPEG that does not decode raises when its scene is read)."""
+        validate = self.check if validate is None else validate
+        reader = self.readers[r]
+        scene = reader.scene_ids[i]
+        rec = reader.read(i, validate=validate)
+        if validate:
+            self._check_record(rec, reader.path, scene)
+        if not self.group_readers[r]:
+            return rec
+        rec = dict(rec)
+        token = decode_token(rec["token"]) if "token" in rec else str(scene)
+        for other in self.group_readers[r].values():
+            extra = other.read(i, validate=validate)
+            got = decode_token(extra["token"])
+            if got != token:
+                raise MismatchedShardError(other.path, token, "token", f"record {i} holds "
+                                           f"token {got}, core record {i} of {reader.path} "
+                                           f"holds {token}: the group shard is not this "
+                                           "shard's; repack the set")  # fmt: skip
+            rec.update({k: v for k, v in extra.items() if k not in ("scene_id", "token")})
+        if "cam" in self.group_readers[r] and decode:
+            path = self.group_readers[r]["cam"].path
+            rec["images"] = decode_cameras(rec, self.inputs.cameras, path, token)
+        if self.inputs.cameras is not None:
+            for k in ("camera_jpeg", "camera_jpeg_size"):
+                rec.pop(k, None)
+        return rec
 
     def _split_entry(self) -> dict:
         """The manifest's table of this split ({} without a manifest)."""
@@ -348,11 +527,7 @@ class SceneSource:
 
     def __getitem__(self, i: int) -> dict:
         r, k = self.index[int(i)]
-        reader = self.readers[r]
-        rec = reader.read(int(k), validate=self.check)
-        if self.check:
-            self._check_record(rec, reader.path, reader.scene_ids[int(k)])
-        return rec
+        return self._read(int(r), int(k))
 
     def __repr__(self) -> str:
         return f"SceneSource({len(self.readers)} shards, {len(self)} scenes)"
@@ -378,17 +553,20 @@ class PadConfig:
                                  f"{2 if f.name == 'centerline' else 1}")  # fmt: skip
 
 
-def pad_config(manifest: dict) -> PadConfig:
+def pad_config(manifest: dict, read_vlm: bool = True) -> PadConfig:
     """The padding of a data set: a packed NAVSIM set's manifest sizes (`navsim.padding`, the
-    maxima over all its splits, so every split batches to one shape; VLM length 1, as it holds
-    no VLM states), else the defaults (the synthetic world's sizes)."""
+    maxima over all its splits, so every split batches to one shape; VLM length
+    `navsim.vlm_length`, the longest VLM state over its splits, or 1 when it holds none or
+    read_vlm is False: its `vlm/` group is not read), else the defaults (the synthetic
+    world's sizes)."""
     nav = manifest.get("navsim")
     if isinstance(nav, dict) and isinstance(nav.get("padding"), dict):
-        return PadConfig(**nav["padding"], vlm_length=max(1, int(nav.get("vlm_length", 0))))
+        length = int(nav.get("vlm_length", 0)) if read_vlm else 0
+        return PadConfig(**nav["padding"], vlm_length=max(1, length))
     return PadConfig()
 
 
-def dataset_padding(path: str | list[str]) -> PadConfig:
+def dataset_padding(path: str | list[str], read_vlm: bool = True) -> PadConfig:
     """`pad_config` of the data set holding `path` (a split folder or shard files: the
     manifest is in the folder above), or the defaults when there is no manifest there."""
     first = pathlib.Path(path[0] if isinstance(path, (list, tuple)) and path else str(path))
@@ -397,7 +575,7 @@ def dataset_padding(path: str | list[str]) -> PadConfig:
         manifest = root / MANIFEST
         if manifest.is_file():
             try:
-                return pad_config(json.loads(manifest.read_text()))
+                return pad_config(json.loads(manifest.read_text()), read_vlm)
             except (OSError, ValueError):
                 return PadConfig()  # read_manifest names a broken manifest where it matters
     return PadConfig()
@@ -409,11 +587,15 @@ def _fit(name: str, n: int, cap: int, scene) -> None:
                               f"{cap}; raise PadConfig")  # fmt: skip
 
 
-def pad_scene(rec: dict, pad: PadConfig, bev_size: int, vlm_dim: int | None = None) -> dict:
+def pad_scene(rec: dict, pad: PadConfig, bev_size: int, vlm_dim: int | None = None,
+              mask_vlm_pad: bool = False) -> dict:  # fmt: skip
     """One stored scene -> fixed-shape arrays with masks (the keys of `batch_spec`).
 
     bev_size: pixels per side of the stored raster; the packed BEV must hold exactly that
     many bits per channel (rounded up to bytes). vlm_dim: the VLM width, if it must match.
+    vlm_mask (L_pad,) bool is True on the scene's L stored rows; mask_vlm_pad also sets its
+    first `vlm_pad_rows` rows False (a record of the `vlm/` group; the tokenizer's left pad).
+    A record with `images` (V, H, W, 3) float32 (`SceneSource` with cameras) passes them on.
     """
     scene = int(rec["scene_id"])
     nb = rec["bev"].shape[-1]
@@ -462,6 +644,10 @@ def pad_scene(rec: dict, pad: PadConfig, bev_size: int, vlm_dim: int | None = No
     _fit("vlm_hidden", n_l, pad.vlm_length, scene)
     vlm = np.zeros((pad.vlm_length, dim), ml_dtypes.bfloat16)
     vlm[:n_l] = rec["vlm_hidden"]
+    vlm_mask = np.arange(pad.vlm_length) < n_l
+    if mask_vlm_pad and "vlm_pad_rows" in rec:
+        vlm_mask &= np.arange(pad.vlm_length) >= int(rec["vlm_pad_rows"])
+    images = {"images": np.asarray(rec["images"], np.float32)} if "images" in rec else {}
     bev = np.unpackbits(rec["bev"], axis=-1, count=bev_size * bev_size)
     bev = bev.reshape(-1, bev_size, bev_size).astype(np.float32)
 
@@ -472,7 +658,7 @@ def pad_scene(rec: dict, pad: PadConfig, bev_size: int, vlm_dim: int | None = No
         "bev": bev,
         "ego_status": rec["ego_status"].astype(np.float32),
         "vlm_hidden": vlm,
-        "vlm_mask": np.arange(pad.vlm_length) < n_l,
+        "vlm_mask": vlm_mask,
         "vlm_length": np.int32(n_l),
         "expert": rec["expert"].astype(np.float32),
         "expert_long": rec["expert_long"].astype(np.float32),
@@ -509,6 +695,7 @@ def pad_scene(rec: dict, pad: PadConfig, bev_size: int, vlm_dim: int | None = No
         "agent_history_present": agents("agent_history_present", False),
         "reference_poses": rec["reference"].astype(np.float32),
         **_navsim_extras(rec, pad, n_poly),
+        **images,
     }
 
 
@@ -528,10 +715,15 @@ def _navsim_extras(rec: dict, pad: PadConfig, n_poly: int) -> dict:
     }
 
 
-def batch_spec(batch_size: int, pad: PadConfig, bev_channels: int, bev_size: int, vlm_dim: int):
-    """{key: (shape, dtype)} of a batch from `make_iterator`."""
+def batch_spec(batch_size: int, pad: PadConfig, bev_channels: int, bev_size: int, vlm_dim: int,
+               cameras: tuple[int, int] | None = None):  # fmt: skip
+    """{key: (shape, dtype)} of a batch from `make_iterator` (cameras (H, W): with `images`
+    (B, 4, H, W, 3) float32, `SceneInputs.cameras`)."""
     b, p, a, t = batch_size, pad.polygons, pad.agents, NUM_OBSERVATION_STEPS
+    images = {} if cameras is None else {
+        "images": ((b, len(CAMERA_VIEWS), *cameras, 3), np.float32)}  # fmt: skip
     return {
+        **images,
         "scene_id": ((b,), np.int64),
         "scene_type": ((b,), np.int32),
         "command": ((b,), np.int32),
@@ -577,11 +769,13 @@ def batch_spec(batch_size: int, pad: PadConfig, bev_channels: int, bev_size: int
 
 
 class _Pad(grain.transforms.Map):
-    def __init__(self, pad: PadConfig, bev_size: int, vlm_dim: int | None):
+    def __init__(self, pad: PadConfig, bev_size: int, vlm_dim: int | None,
+                 mask_vlm_pad: bool = False):  # fmt: skip
         self.pad, self.bev_size, self.vlm_dim = pad, bev_size, vlm_dim
+        self.mask_vlm_pad = mask_vlm_pad
 
     def map(self, element):
-        return pad_scene(element, self.pad, self.bev_size, self.vlm_dim)
+        return pad_scene(element, self.pad, self.bev_size, self.vlm_dim, self.mask_vlm_pad)
 
 
 def _positive_int(value) -> bool:
@@ -614,6 +808,7 @@ def make_dataset(
     on_bad_scene: BadScene = "raise",
     check: bool = True,
     withhold_vlm: bool = False,
+    inputs: SceneInputs | None = None,
 ) -> grain.MapDataset:
     """grain pipeline: source -> seeded shuffle (reshuffled every epoch) -> repeat ->
     per-process slice -> pad -> batch.
@@ -627,6 +822,8 @@ def make_dataset(
     withhold_vlm: give every scene without its VLM states (`_WithholdVLM`).
     pad: None pads to the data set's own sizes (`dataset_padding`: a packed NAVSIM set's
     manifest, else the synthetic world's defaults).
+    inputs: the shard groups to read (`SceneInputs`: VLM states, cameras; None: the set's
+    VLM states, no cameras).
     Raises ValueError when a finite number of epochs gives no full batch (drop_remainder).
     """
     if not _positive_int(batch_size):
@@ -637,11 +834,12 @@ def make_dataset(
         raise ValueError(f"make_dataset: shard_count {shard_count!r}, wanted >= 1")
     if not 0 <= shard_index < shard_count:
         raise ValueError(f"make_dataset: shard_index {shard_index} not in [0, {shard_count})")
+    source = SceneSource(path, on_bad_scene=on_bad_scene, check=check, inputs=inputs)
     if pad is None:
-        pad = dataset_padding(path)
+        groups = (source.manifest or {}).get("shard_groups") or []
+        pad = dataset_padding(path, read_vlm="vlm" in source.groups or "vlm" not in groups)
     if not isinstance(pad, PadConfig):
         raise TypeError(f"make_dataset: pad must be a PadConfig, got {type(pad).__name__}")
-    source = SceneSource(path, on_bad_scene=on_bad_scene, check=check)
     if len(source) == 0:
         raise IncompleteDatasetError(str(path), "-", "-", "no scenes to read"
                                      + (" (all skipped)" if source.skipped else ""))  # fmt: skip
@@ -660,7 +858,7 @@ def make_dataset(
         ds = ds.repeat(num_epochs)
     if shard_count > 1:
         ds = ds[shard_index::shard_count]
-    ds = ds.map(_Pad(pad, source.bev_size or 64, source.vlm_dim))
+    ds = ds.map(_Pad(pad, source.bev_size or 64, source.vlm_dim, source.inputs.mask_vlm_pad))
     if withhold_vlm:
         ds = ds.map(_WithholdVLM())
     ds = ds.batch(batch_size, drop_remainder=drop_remainder)

@@ -17,6 +17,12 @@ arrays (`LOG_REQUIRED`) and a metric cache in cfjax's metric-cache layout
     OUT/<split>/shard_*.cfs      one record per scene: `cfjax.data.schema.FIELDS` plus the
                                  `navsim` field group (token, timestamp_us, polygon_object,
                                  reference_states)
+    OUT/<split>/vlm/shard_*.cfs  shard group `vlm` (if the staging has it): per scene token,
+                                 vlm_hidden bf16 (L, D), vlm_pad_rows and the VLM cache's
+                                 command / status check values
+    OUT/<split>/cam/shard_*.cfs  shard group `cam`: token, the 4 original JPEG files
+                                 [CAM_F0, CAM_B0, CAM_L0, CAM_R0] concatenated, their sizes,
+                                 intrinsics and sensor2lidar
     OUT/tokens/<split>.txt       the split's tokens (packed and failed), one a line
     OUT/failures.jsonl           one line per scene that was not packed (split, file, token,
                                  field)
@@ -43,7 +49,20 @@ simplified or truncated: padding sizes are the maxima over the packed scenes (wr
 p99.9 to the manifest, `padding`), and a scene over a budget given with --max-* is a failure
 naming file, token and field. Synthetic-world semantics without a NAVSIM counterpart hold
 their "none" values (closed_exit -1, hazard False, twin_* -1, ...); there is no VLM state
-(L = 0), no caption and no lane centreline (they need maps / the VLM cache).
+(L = 0, unless the staging has the vlm group), no caption and no lane centreline (it needs
+the maps).
+
+Shard groups. The staging manifest's "groups" (a subset of ["vlm", "cam"]) says which extra
+arrays every scene carries (`GROUP_REQUIRED`: `vlm_hidden_bf16` uint16 (L, D) bf16 bit
+patterns, `vlm_pad_rows`, `vlm_command_one_hot` (4,), `vlm_status_feature` (8,); or
+`camera_jpeg` uint8 (NJ,), `camera_jpeg_size` (4,), `camera_intrinsics` (4, 3, 3),
+`camera_sensor2lidar` (4, 4, 4)). Each group is written to its own shards, one record per
+core record, same shard names, same order, each record carrying the token: a loader reads a
+group only when its model needs it and joins by index, checking the token. A scene lacking a
+listed group's arrays, or whose check values disagree with its log, is a failure (file,
+token, field); `--add` refuses a split whose groups are not the set's. The manifest records
+`shard_groups`, `navsim.vlm` {length, dim} and `navsim.vlm_length` (the longest L over the
+splits); the VLM width D is the set's `world.vlm_dim`.
 """
 
 from __future__ import annotations
@@ -62,7 +81,13 @@ from pathlib import Path
 import ml_dtypes
 import numpy as np
 
-from cfjax.data.schema import SCHEMA_VERSION, DataError, encode_token, validate_record
+from cfjax.data.schema import (
+    CAMERA_VIEWS,
+    SCHEMA_VERSION,
+    DataError,
+    encode_token,
+    validate_record,
+)
 from cfjax.data.shards import write_shard
 from cfjax.metrics.scene import AGENT_TYPES, NUM_OBSERVATION_STEPS, MapLayer, ObjectType
 
@@ -148,6 +173,147 @@ def check_scene(rec: dict, path: str, token: str) -> dict:
                         f"{int(rec['cache_time_us'])} us, log frame 3 at "
                         f"{int(rec['timestamp_us'])} us")  # fmt: skip
     return rec
+
+
+# Shard groups a staging scene may carry (navsim_bridge/staging_inputs.py; the staging
+# manifest's "groups" lists those every scene has): exact dtype and shape per array.
+GROUP_REQUIRED: dict[str, dict[str, tuple[str, tuple]]] = {
+    "vlm": {
+        "vlm_hidden_bf16": ("uint16", ("L", "D")),  # bf16 bit patterns of hidden_states[-1]
+        "vlm_pad_rows": ("int", ()),
+        "vlm_command_one_hot": ("float", (4,)),
+        "vlm_status_feature": ("float", (8,)),
+    },
+    "cam": {
+        "camera_jpeg": ("uint8", ("NJ",)),
+        "camera_jpeg_size": ("int", (4,)),
+        "camera_intrinsics": ("float", (4, 3, 3)),
+        "camera_sensor2lidar": ("float", (4, 4, 4)),
+    },
+}
+STATUS_ATOL = 1e-4  # vlm_status_feature's v / a against the log's (float32 both)
+
+
+def staging_groups(manifest: dict | None, path: str) -> tuple[str, ...]:
+    """The shard groups a staging folder's manifest lists ("groups"), in cfjax's order
+    (vlm, cam); () without a manifest or the entry. An unknown name raises PackError."""
+    listed = (manifest or {}).get("groups", [])
+    if not isinstance(listed, list) or not all(isinstance(g, str) for g in listed):
+        raise PackError(path, "-", "groups", f"{listed!r}, wanted a list of group names")
+    unknown = sorted(set(listed) - set(GROUP_REQUIRED))
+    if unknown:
+        raise PackError(path, "-", "groups", f"{unknown} are unknown (this cfjax packs "
+                        f"{list(GROUP_REQUIRED)})")  # fmt: skip
+    return tuple(g for g in GROUP_REQUIRED if g in listed)
+
+
+def _check_group_arrays(rec: dict, group: str, path: str, token: str) -> dict[str, int]:
+    sizes: dict[str, int] = {}
+    for name, (kind, shape) in GROUP_REQUIRED[group].items():
+        if name not in rec:
+            raise PackError(
+                path,
+                token,
+                name,
+                f"absent, but the staging manifest lists group "
+                f"{group!r} (a partial export of that group? re-export the scene)",
+            )
+        arr = np.asarray(rec[name])
+        ok = {"int": arr.dtype.kind in "iu", "float": arr.dtype.kind == "f"}.get(
+            kind, arr.dtype == np.dtype(kind))  # fmt: skip
+        if not ok or arr.ndim != len(shape):
+            raise PackError(path, token, name, f"dtype {arr.dtype} shape {arr.shape}, wanted "
+                            f"{kind} {shape}")  # fmt: skip
+        for n, want in zip(arr.shape, shape):
+            if (n != want) if isinstance(want, int) else (sizes.setdefault(want, n) != n):
+                raise PackError(path, token, name, f"shape {arr.shape}, wanted {shape} with "
+                                f"{sizes}")  # fmt: skip
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+            raise PackError(path, token, name, "non-finite values")
+    return sizes
+
+
+def build_group_records(rec: dict, path: str, token: str, scene_id: int,
+                        groups: tuple[str, ...], vlm_dim: int) -> dict[str, dict]:  # fmt: skip
+    """{group: record} of one checked staging scene's shard groups (`SHARD_GROUPS`).
+
+    vlm: `vlm_hidden` bfloat16 (L, D) (the uint16 bit patterns viewed, not converted, so the
+    bits are the VLM's), `vlm_pad_rows` int32 in 0 .. L, and the cache's command one-hot (4,)
+    and status feature (8,) float32, which must agree with the log's frame 3 (command exactly,
+    v / a within STATUS_ATOL). cam: the 4 JPEG files as stored, each starting with the JPEG
+    start-of-image and ending with the end-of-image marker. Raises PackError naming the
+    staging field."""
+    out: dict[str, dict] = {}
+    base = {"scene_id": np.int64(scene_id), "token": encode_token(token)}
+    if "vlm" in groups:
+        sizes = _check_group_arrays(rec, "vlm", path, token)
+        if sizes["L"] < 1 or sizes["D"] != vlm_dim:
+            raise PackError(path, token, "vlm_hidden_bf16", f"shape {rec['vlm_hidden_bf16'].shape}"
+                            f", wanted (L >= 1, {vlm_dim}): the set's VLM width (--vlm-dim, or "
+                            "the first scene's)")  # fmt: skip
+        hidden = np.ascontiguousarray(rec["vlm_hidden_bf16"]).view(ml_dtypes.bfloat16)
+        pad_rows = int(rec["vlm_pad_rows"])
+        if not 0 <= pad_rows <= sizes["L"]:
+            raise PackError(path, token, "vlm_pad_rows", f"{pad_rows}, wanted 0 .. {sizes['L']}")
+        cmd = np.asarray(rec["vlm_command_one_hot"], np.float32)
+        want_cmd = rec["driving_command"][3].astype(np.float32)
+        if not np.array_equal(cmd, want_cmd):
+            raise PackError(path, token, "vlm_command_one_hot", f"{cmd.tolist()}, the log's "
+                            f"frame-3 command is {want_cmd.tolist()}: a VLM state of another "
+                            "scene?")  # fmt: skip
+        status = np.asarray(rec["vlm_status_feature"], np.float32)
+        want = np.concatenate([want_cmd, rec["ego_velocity"][3], rec["ego_acceleration"][3]])
+        if not np.allclose(status, want.astype(np.float32), rtol=0, atol=STATUS_ATOL):
+            raise PackError(
+                path,
+                token,
+                "vlm_status_feature",
+                f"{status.tolist()}, the log's "
+                f"frame 3 gives (command, v, a) {want.astype(np.float32).tolist()}",
+            )
+        out["vlm"] = {**base, "vlm_hidden": hidden, "vlm_pad_rows": np.int32(pad_rows),
+                      "vlm_command_one_hot": cmd, "vlm_status_feature": status}  # fmt: skip
+    if "cam" in groups:
+        _check_group_arrays(rec, "cam", path, token)
+        blob = np.ascontiguousarray(rec["camera_jpeg"])
+        size = np.asarray(rec["camera_jpeg_size"], np.int64)
+        if size.min() < 4 or int(size.sum()) != blob.size:
+            raise PackError(
+                path,
+                token,
+                "camera_jpeg_size",
+                f"{size.tolist()} bytes, wanted "
+                f"4 views of >= 4 bytes summing to the {blob.size} of camera_jpeg",
+            )
+        starts = np.concatenate([[0], np.cumsum(size)])
+        for v, view in enumerate(CAMERA_VIEWS):
+            one = blob[starts[v] : starts[v + 1]]
+            if bytes(one[:2]) != b"\xff\xd8" or bytes(one[-2:]) != b"\xff\xd9":
+                raise PackError(path, token, "camera_jpeg", f"view {v} ({view}, bytes "
+                                f"{starts[v]} .. {starts[v + 1]}) is no whole JPEG file (no "
+                                "start / end-of-image marker)")  # fmt: skip
+        out["cam"] = {
+            **base,
+            "camera_jpeg": blob,
+            "camera_jpeg_size": size.astype(np.int32),
+            "camera_intrinsics": rec["camera_intrinsics"].astype(np.float32),
+            "camera_sensor2lidar": rec["camera_sensor2lidar"].astype(np.float32),
+        }
+    return out
+
+
+def staging_vlm_width(files: list[str]) -> int | None:
+    """D of the first `vlm_hidden_bf16` in the staging files (only that member is read), or
+    None if there is none."""
+    for f in files:
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                for k in z.files:
+                    if k.endswith("/vlm_hidden_bf16") and z[k].ndim == 2:
+                        return int(z[k].shape[1])
+        except Exception:  # noqa: BLE001 - an unreadable shard is reported by the pack
+            continue
+    return None
 
 
 def staging_files(staging: str | os.PathLike) -> list[str]:
@@ -515,6 +681,13 @@ def record_sizes(record: dict) -> dict[str, int]:
 # --------------------------------------------------------------------------- the pack
 
 
+def _summary(values: list[int]) -> dict[str, float]:
+    """max, mean and min of per-scene counts (0 for none)."""
+    if not values:
+        return {"max": 0, "mean": 0.0, "min": 0}
+    return {"max": int(max(values)), "mean": float(np.mean(values)), "min": int(min(values))}
+
+
 def _percentile(values: list[int], q: float) -> float:
     return float(np.percentile(np.asarray(values, np.float64), q)) if values else 0.0
 
@@ -544,10 +717,11 @@ def _read_tokens_file(path: str) -> list[str]:
         return [line.strip() for line in fh if line.strip()]
 
 
-def _existing_set(out: str, split: str, reach: float, vlm_dim: int, world: dict,
-                  channels: list) -> tuple[dict, dict[str, str]]:  # fmt: skip
+def _existing_set(out: str, split: str, reach: float, vlm_dim: int, world: dict, channels: list,
+                  groups: tuple[str, ...] = ()) -> tuple[dict, dict[str, str]]:  # fmt: skip
     """(manifest, token -> its split) of the packed set `out` that --add extends; refuses a
-    set packed with another reach / VLM width / raster, or one that has `split` already."""
+    set packed with another reach / VLM width / raster / shard groups, or one that has
+    `split` already."""
     manifest = read_packed_manifest(out)
     path = os.path.join(out, "manifest.json")
     nav = manifest["navsim"]
@@ -562,6 +736,12 @@ def _existing_set(out: str, split: str, reach: float, vlm_dim: int, world: dict,
         if have != want:
             raise PackError(path, "-", field, f"the set has {have!r}, this pack would write "
                             f"{want!r} (--reach / --vlm-dim must be the set's)")  # fmt: skip
+    have_groups = list(manifest.get("shard_groups", []))
+    if have_groups != list(groups):
+        raise PackError(path, "-", "shard_groups", f"the set has shard groups {have_groups}, "
+                        f"the staging of split {split!r} {list(groups)} (its manifest.json "
+                        "'groups'): every split of a set carries the same groups; re-export "
+                        "the split with them (or without)")  # fmt: skip
     owner: dict[str, str] = {}
     for name in manifest["splits"]:
         listed = os.path.join(out, "tokens", f"{name}.txt")
@@ -576,7 +756,7 @@ def _existing_set(out: str, split: str, reach: float, vlm_dim: int, world: dict,
 
 def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navtest",
          stats_only: bool = False, reach: float = DEFAULT_REACH, shard_size: int = 256,
-         vlm_dim: int = DEFAULT_VLM_DIM, budgets: dict | None = None, overwrite: bool = False,
+         vlm_dim: int | None = None, budgets: dict | None = None, overwrite: bool = False,
          log=print, add: bool = False) -> dict:  # fmt: skip
     """Pack (module docstring); returns the manifest (stats_only: the statistics only).
 
@@ -586,7 +766,13 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
     VLM width; a token of the staging that is in one of its splits already is refused before
     anything is written); the split folder is renamed in complete, then the manifest is
     replaced, with the padding the maximum over all splits (the loader pads every split to
-    it). Scene ids continue after the set's tokens, so they stay unique over the splits."""
+    it). Scene ids continue after the set's tokens, so they stay unique over the splits.
+
+    Shard groups: the staging manifest's "groups" (vlm, cam) are written as
+    `out/<split>/<group>/shard_*.cfs`, one group record per core record, same file names and
+    record order (`build_group_records`); a scene lacking a listed group's arrays fails.
+    vlm_dim None: the set's (add), else the staging's VLM width (vlm group), else
+    DEFAULT_VLM_DIM."""
     from cfjax.world.bev import CHANNELS, BevConfig
 
     staging, out = str(staging), str(out)
@@ -604,6 +790,12 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
     if os.path.exists(src_path):
         with open(src_path) as fh:
             source_manifest = json.load(fh)
+    groups = staging_groups(source_manifest, src_path)
+    has_set = os.path.exists(os.path.join(out, "manifest.json"))
+    if vlm_dim is None and add and not stats_only and has_set:
+        vlm_dim = int(read_packed_manifest(out)["world"]["vlm_dim"])
+    if vlm_dim is None:
+        vlm_dim = (staging_vlm_width(files) if "vlm" in groups else None) or DEFAULT_VLM_DIM
     start = time.time()
     bev_cfg = BevConfig()
     world = {"bev": {"size": bev_cfg.size, "resolution": bev_cfg.resolution,
@@ -613,7 +805,7 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
         raise FileNotFoundError(f"{out}: no packed set to add split {split!r} to; pack its "
                                 "first split without --add")  # fmt: skip
     if add and not stats_only:
-        old, owner = _existing_set(out, split, reach, vlm_dim, world, list(CHANNELS))
+        old, owner = _existing_set(out, split, reach, vlm_dim, world, list(CHANNELS), groups)
     failures: list[dict] = []
     # Pass 1: the tokens of every shard (an npz member read alone), for the scene ids.
     shard_tokens: dict[str, list[str]] = {}
@@ -657,17 +849,25 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
             "navsim": {"pack_version": PACK_VERSION, "reach_m": float(reach)}}  # fmt: skip
     files_out: dict[str, int] = {}
     buffer: list[dict] = []
+    group_buffer: dict[str, list[dict]] = {g: [] for g in groups}
 
     def flush() -> None:
-        # Shards are written as they fill, so memory holds one shard of records at a time.
+        # Shards are written as they fill, so memory holds one shard of records at a time;
+        # each group's shard takes the core shard's name and records, in the same order.
         if buffer:
             name = f"shard_{len(files_out):05d}.cfs"
             write_shard(os.path.join(tmp, split, name), buffer, meta, groups=GROUPS)
+            for g, recs in group_buffer.items():
+                os.makedirs(os.path.join(tmp, split, g), exist_ok=True)
+                write_shard(os.path.join(tmp, split, g, name), recs, {**meta, "shard_group": g},
+                            groups=(g,), core=False)  # fmt: skip
+                recs.clear()
             files_out[name] = len(buffer)
             buffer.clear()
 
     # Pass 2: shard by shard (in the order of their first token), scenes in token order.
     sizes, reduced, packed_tokens = [], [], []
+    vlm_rows, pad_rows, camera_bytes = [], [], []
     for f in sorted(shard_tokens, key=lambda f: min(shard_tokens[f], default="")):
         try:
             tokens, raw, bad = read_staging_shard(f)
@@ -688,6 +888,10 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
                                "it; nothing is truncated)")  # fmt: skip
                         raise PackError(f, token, SIZE_FIELDS[key], why)
                 validate_record(rec, f, token, GROUPS)
+                extra = build_group_records(raw[token], f, token, scene_id[token], groups,
+                                            vlm_dim)  # fmt: skip
+                for g, r in extra.items():
+                    validate_record(r, f, token, (g,), core=False)
             except DataError as e:
                 failures.append({"file": e.file, "token": str(e.scene), "field": e.field,
                                  "error": str(e)})  # fmt: skip
@@ -695,23 +899,36 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
             sizes.append(size)
             reduced.append(red)
             packed_tokens.append(token)
+            if "vlm" in extra:
+                vlm_rows.append(int(extra["vlm"]["vlm_hidden"].shape[0]))
+                pad_rows.append(int(extra["vlm"]["vlm_pad_rows"]))
+            if "cam" in extra:
+                camera_bytes.append(int(extra["cam"]["camera_jpeg"].size))
             if not stats_only:
                 buffer.append(rec)
+                for g, r in extra.items():
+                    group_buffer[g].append(r)
                 if len(buffer) == shard_size:
                     flush()
     if not stats_only:
         flush()
     stats = statistics(sizes)
+    group_stats: dict = {}
+    if "vlm" in groups:
+        group_stats["vlm"] = {"dim": int(vlm_dim), "length": _summary(vlm_rows),
+                              "pad_rows": _summary(pad_rows)}  # fmt: skip
+    if "cam" in groups:
+        group_stats["cam"] = {"jpeg_bytes": _summary(camera_bytes)}
     # Tokens of unreadable staging files are unknown; the export manifest still counts them.
     listed = {x.get("shard"): x.get("tokens", 0) for x in (source_manifest or {}).get("shards", [])}
     lost = sum(int(listed.get(os.path.basename(f), 0)) for f in unreadable)
     n = len(all_tokens) + lost
     failed = sorted({x["token"] for x in failures} - {"*"})
     if stats_only:
-        log(json.dumps(stats, indent=1))
+        log(json.dumps({**stats, **group_stats}, indent=1))
         log(f"statistics of {split}: N = {n}, {len(sizes)} scenes readable, {len(failed)} "
             f"failed ({time.time() - start:.1f} s)")  # fmt: skip
-        return {"statistics": stats, "failures": failures}
+        return {"statistics": stats, "shard_groups": group_stats, "failures": failures}
     own_pad = {k: max(stats[k]["max"], 2 if k == "centerline" else 1) for k in SIZE_FIELDS}
     entry = {
         "source": source_manifest, "staging": os.path.abspath(staging),
@@ -725,15 +942,20 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
         "num_tokens": n, "num_packed": len(packed_tokens), "failed_tokens": failed,
         "tokens_in_unreadable_files": lost,
         "unreadable_staging_files": [os.path.basename(f) for f in unreadable],
-        "scene_id_offset": offset,
+        "scene_id_offset": offset, "shard_groups": group_stats,
     }  # fmt: skip
     splits_nav = dict(old["navsim"]["splits"]) if old else {}
     splits_nav[split] = entry
     # One padding for every split: the loader pads each batch to the manifest's sizes.
     pad = {k: max(s["padding"][k] for s in splits_nav.values()) for k in SIZE_FIELDS}
-    # vlm_length 0: no VLM states (the trainer refuses a Flow that reads them).
+    # vlm_length 0: no VLM states (the trainer refuses a Flow that reads them); else the
+    # longest scene's L over every split (the loader pads each split to it).
+    vlm_length = max((s.get("shard_groups", {}).get("vlm", {}).get("length", {}).get("max", 0)
+                      for s in splits_nav.values()), default=0)  # fmt: skip
     navsim = {"pack_version": PACK_VERSION, "reach_m": float(reach), "groups": list(GROUPS),
-              "padding": pad, "vlm_length": 0, "splits": splits_nav}  # fmt: skip
+              "padding": pad, "vlm_length": int(vlm_length), "splits": splits_nav}  # fmt: skip
+    if "vlm" in groups:
+        navsim["vlm"] = {"length": int(vlm_length), "dim": int(vlm_dim), "dtype": "bfloat16"}
     splits = dict(old["splits"]) if old else {}
     splits[split] = {"scenes": len(packed_tokens), "shards": len(files_out), "files": files_out}
     manifest = {
@@ -742,6 +964,7 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
         "world": world,
         "bev_channels": list(CHANNELS),
         "splits": splits,
+        "shard_groups": list(groups),
         "navsim": navsim,
     }
     new_failures = [{**x, "split": split} for x in failures]
@@ -839,8 +1062,9 @@ def main(argv=None) -> int:
         "ego-frame box outside which whole map objects / agents are dropped",
     )
     q.add_argument("--shard-size", type=int, default=256)
-    q.add_argument("--vlm-dim", type=int, default=DEFAULT_VLM_DIM, help="VLM width recorded "
-                   "(no VLM states are packed; a planner's width must match)")  # fmt: skip
+    q.add_argument("--vlm-dim", type=int, default=None, help="VLM width D of the set (a "
+                   "planner's must match); default: the staging's VLM states' width (group "
+                   f"vlm), the set's (--add), else {DEFAULT_VLM_DIM}")  # fmt: skip
     for name, what in (
         ("rings", "rings"),
         ("ring-vertices", "vertices of one ring"),
@@ -856,7 +1080,8 @@ def main(argv=None) -> int:
         )
     q.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     q.add_argument("--add", action="store_true", help="add --split to the packed set OUT "
-                   "(same --reach and --vlm-dim; a token in two splits is refused)")  # fmt: skip
+                   "(same --reach, --vlm-dim and shard groups; a token in two splits is "
+                   "refused)")  # fmt: skip
     args = p.parse_args(argv)
     try:
         result = pack(args.staging, args.out, args.split, args.stats, args.reach,

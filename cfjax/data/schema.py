@@ -25,6 +25,12 @@ cfjax.data.navsim pack`): the scene token as 16 ASCII bytes (uint8, like `captio
 record stays plain numbers), the frame-3 time in us, the ring -> map object index (P counts
 rings there: holes and MultiPolygon parts are rings of their object, each repeating the
 object's layer and on-route flag), and the 41-state PDM-Closed reference the score tracks.
+
+Shard groups (`SHARD_GROUPS`): `vlm` (`VLM_FIELDS`) and `cam` (`CAM_FIELDS`) live in shards
+of their own beside the core shards (header "core": false; records hold `scene_id`, the
+token and the group's fields), same partition and order, so a loader that does not need them
+never reads them. `vlm_hidden` there is the VLM's last hidden state, stored as bfloat16 (2
+bytes a value, decoded through ml_dtypes), and replaces the core record's empty one.
 """
 
 from __future__ import annotations
@@ -114,20 +120,45 @@ NAVSIM_FIELDS: tuple[Field, ...] = (
         "PDM-Closed reference 0..4 s at 0.1 s, StateIndex columns, poses in the ego frame",
     ),
 )
-GROUPS: dict[str, tuple[Field, ...]] = {"navsim": NAVSIM_FIELDS}
+# Shard groups: fields stored in shards of their own (OUT/<split>/<group>/shard_*.cfs, beside
+# the core shards OUT/<split>/shard_*.cfs, same partition and record order), so a loader that
+# does not need them never reads their bytes. Each record repeats the scene's token, which the
+# loader checks against the core record of the same index. `vlm_hidden` is the core field's
+# own definition: the core record keeps an empty (0, D) one, the group's replaces it.
+_TOKEN = NAVSIM_FIELDS[0]
+VLM_FIELDS: tuple[Field, ...] = (
+    _TOKEN,
+    FIELD_BY_NAME["vlm_hidden"],
+    Field("vlm_pad_rows", "int32", (), "leading tokenizer-pad rows of vlm_hidden (0: none)"),
+    Field("vlm_command_one_hot", "float32", (4,), "the VLM cache's command one-hot (check)"),
+    Field("vlm_status_feature", "float32", (8,), "the VLM cache's cmd 4 + v 2 + a 2 (check)"),
+)
+CAMERA_VIEWS = ("CAM_F0", "CAM_B0", "CAM_L0", "CAM_R0")  # the release's stacking order
+CAM_FIELDS: tuple[Field, ...] = (
+    _TOKEN,
+    Field("camera_jpeg", "uint8", ("NJ",), "the 4 original JPEG files, concatenated"),
+    Field("camera_jpeg_size", "int32", (4,), "bytes of each view's JPEG, CAMERA_VIEWS order"),
+    Field("camera_intrinsics", "float32", (4, 3, 3), "K of each view at its original size [px]"),
+    Field("camera_sensor2lidar", "float32", (4, 4, 4), "camera -> lidar transform [m]"),
+)
+SHARD_GROUPS: dict[str, tuple[Field, ...]] = {"vlm": VLM_FIELDS, "cam": CAM_FIELDS}
+GROUPS: dict[str, tuple[Field, ...]] = {"navsim": NAVSIM_FIELDS, **SHARD_GROUPS}
 ALL_FIELDS: dict[str, Field] = {
     **FIELD_BY_NAME,
     **{f.name: f for group in GROUPS.values() for f in group},
 }
+# A shard of a shard group holds its group's fields and the scene id (`core` False).
+_SCENE_ID = FIELD_BY_NAME["scene_id"]
 
 
-def group_fields(groups=()) -> tuple[Field, ...]:
-    """`FIELDS` then the fields of each named group (unknown names raise KeyError)."""
-    out = list(FIELDS)
+def group_fields(groups=(), core: bool = True) -> tuple[Field, ...]:
+    """`FIELDS` (core False: only `scene_id`) then the fields of each named group, each
+    name once (unknown group names raise KeyError)."""
+    out = list(FIELDS) if core else [_SCENE_ID]
     for g in groups:
         if g not in GROUPS:
             raise KeyError(f"unknown field group {g!r}; this cfjax knows {sorted(GROUPS)}")
-        out.extend(GROUPS[g])
+        out.extend(f for f in GROUPS[g] if f not in out)
     return tuple(out)
 
 
@@ -183,12 +214,13 @@ class MismatchedShardError(DataError):
 
 
 def validate_record(
-    record: dict, file: str = "<memory>", scene: str | int = "?", groups=()
+    record: dict, file: str = "<memory>", scene: str | int = "?", groups=(), core: bool = True
 ) -> dict:
-    """Check one record against `FIELDS` (and the fields of `groups`); returns it. Raises
-    the `DataError` subclasses."""
+    """Check one record against `FIELDS` (and the fields of `groups`; core False: a shard
+    group's record, `scene_id` and the groups' fields only); returns it. Raises the
+    `DataError` subclasses."""
     sizes: dict[str, int] = {}
-    for f in group_fields(groups):
+    for f in group_fields(groups, core):
         if f.name not in record or record[f.name] is None:
             raise MissingFieldError(file, scene, f.name, "required by schema "
                                     f"v{SCHEMA_VERSION} but absent")  # fmt: skip
@@ -207,10 +239,28 @@ def validate_record(
                     file, scene, f.name, f"shape {arr.shape}, wanted {f.shape} with {sizes}"
                 )
         if arr.dtype.kind == "f" or f.dtype == "bfloat16":
-            finite = np.isfinite(arr.astype(np.float32))
+            if f.dtype == "bfloat16":
+                # All exponent bits set is inf / NaN: an integer test on the bit patterns
+                # spares a float32 copy of the (2800, 1536) VLM states.
+                finite = (np.ascontiguousarray(arr).view(np.uint16) & 0x7F80) != 0x7F80
+            else:
+                finite = np.isfinite(arr)
             if not finite.all():
                 bad = tuple(int(i) for i in np.argwhere(~finite)[0])
                 raise NonFiniteError(file, scene, f.name, f"non-finite value at index {bad}")
+    if "vlm" in groups:
+        rows = int(record["vlm_pad_rows"])
+        if not 0 <= rows <= record["vlm_hidden"].shape[0]:
+            why = f"{rows}, wanted 0 .. {record['vlm_hidden'].shape[0]} (the rows of vlm_hidden)"
+            raise FieldShapeError(file, scene, "vlm_pad_rows", why)
+    if "cam" in groups:
+        size = np.asarray(record["camera_jpeg_size"], np.int64)
+        if size.min() < 1 or int(size.sum()) != record["camera_jpeg"].shape[0]:
+            why = (f"{size.tolist()} do not sum to the {record['camera_jpeg'].shape[0]} bytes "
+                   "of camera_jpeg (or a view is empty)")  # fmt: skip
+            raise FieldShapeError(file, scene, "camera_jpeg_size", why)
+    if not core:
+        return record
     if int(np.sum(record["polygon_num_vertices"])) != sizes["NV"]:
         raise FieldShapeError(file, scene, "polygon_num_vertices", "does not sum to the "
                               f"{sizes['NV']} rows of polygon_vertices")  # fmt: skip

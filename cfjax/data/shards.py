@@ -44,12 +44,16 @@ from cfjax.data.schema import (
 MAGIC = b"CFJXSHRD"
 
 
-def group_fields(groups=()) -> tuple:
-    """This module's `FIELDS`, then the fields of each group (`cfjax.data.schema.GROUPS`)."""
+def group_fields(groups=(), core: bool = True) -> tuple:
+    """`FIELDS` (core False: `scene_id` alone), then the fields of each group
+    (`cfjax.data.schema.GROUPS`), each once."""
     unknown = [g for g in groups if g not in GROUPS]
     if unknown:
         raise KeyError(f"unknown field groups {unknown}; this cfjax knows {sorted(GROUPS)}")
-    return tuple(FIELDS) + tuple(f for g in groups for f in GROUPS[g])
+    out = list(FIELDS) if core else [ALL_FIELDS["scene_id"]]
+    for g in groups:
+        out.extend(f for f in GROUPS[g] if f not in out)  # `token` is in several groups
+    return tuple(out)
 
 
 _MAX_DIMS = 4
@@ -77,7 +81,7 @@ def _encode(record: dict, names: list[str]) -> bytes:
 
 def write_shard(
     path: str, records: list[dict], meta: dict | None = None, validate: bool = True,
-    groups: tuple[str, ...] = (),
+    groups: tuple[str, ...] = (), core: bool = True,
 ) -> None:  # fmt: skip
     """Write records to `path` atomically (tmp + rename).
 
@@ -85,12 +89,15 @@ def write_shard(
     write deliberately bad files for tests of the reader).
     groups: field groups (`cfjax.data.schema.GROUPS`) every record carries beside `FIELDS`;
     listed in the header (a shard without groups has no "groups" entry, as before).
+    core: False writes a shard of a shard group (`cfjax.data.schema.SHARD_GROUPS`): its
+    records hold `scene_id` and the groups' fields only, and the header says "core": false
+    (a core shard has no "core" entry, so its bytes are as before).
     """
-    all_fields = group_fields(groups)
+    all_fields = group_fields(groups, core)
     names = [f.name for f in all_fields]
     if validate:
         for i, r in enumerate(records):
-            validate_record(r, path, int(r.get("scene_id", i)), groups)
+            validate_record(r, path, int(r.get("scene_id", i)), groups, core)
     blobs = [_encode(r, names) for r in records]
     fields = [{"name": f.name, "dtype": f.dtype, "ndim": len(f.shape)} for f in all_fields]
 
@@ -109,6 +116,8 @@ def write_shard(
         }
         if groups:
             header["groups"] = list(groups)
+        if not core:
+            header["core"] = False
         return json.dumps(header, sort_keys=True).encode()
 
     # The header holds absolute offsets, which depend on its own length: iterate to a fixpoint.
@@ -168,11 +177,13 @@ class ShardReader:
             raise SchemaVersionError(self.path, "-", "groups", why)
         self.header = header
         self.groups = tuple(groups)
+        #  False: a shard of a shard group (scene_id and the group's fields, no core fields).
+        self.core = header.get("core", True) is not False
         self.meta = header["meta"]
         self.fields = header["fields"]
-        self._required = {f.name for f in group_fields(self.groups)}
+        self._required = {f.name for f in group_fields(self.groups, self.core)}
         present = {f["name"] for f in self.fields}
-        for f in group_fields(self.groups):
+        for f in group_fields(self.groups, self.core):
             if f.name not in present:
                 raise MissingFieldError(self.path, "all", f.name, "not in the shard's fields")
         self.scene_ids = list(header["scene_ids"])
@@ -238,5 +249,5 @@ class ShardReader:
                                         "(corrupted bytes)")  # fmt: skip
             out[name] = np.frombuffer(data, dtype).reshape(shape)
         if validate:
-            validate_record(out, self.path, scene, self.groups)
+            validate_record(out, self.path, scene, self.groups, self.core)
         return out

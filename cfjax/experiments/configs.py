@@ -71,7 +71,9 @@ def small_model() -> ChainFlowConfig:
 def paper_model() -> ChainFlowConfig:
     """The paper's sizes (d 256, K 64, 4 refiner layers, 12 DiT blocks, rank-32 LoRA) on
     one BEV raster: 8-pixel patches, since the ViT's 14-pixel patch needs a raster size that
-    is a multiple of 14."""
+    is a multiple of 14. The release's input, the 4 cameras of a packed set's cam/ group, is
+    `--data.scene-input cameras --data.image-size 672 1148 --model.encoder.patch-size 14`
+    (`for_dataset` then builds the encoder for 4 views of 672 x 1148 x 3)."""
     base = ChainFlowConfig.paper()
     encoder = dataclasses.replace(
         base.encoder, image_size=(64, 64), patch_size=8, in_channels=8, num_views=1,
@@ -137,7 +139,8 @@ def _paper() -> RunConfig:
     return RunConfig(
         name="paper",
         description="The paper's NAVSIM v1 settings (8 GPUs x batch 8, 25 + 40 epochs of "
-        "navtrain's 103,288 scenes); needs a NAVSIM-derived data set at --data.path.",
+        "navtrain's 103,288 scenes); needs a NAVSIM-derived data set at --data.path (cameras: "
+        "--data.scene-input cameras --model.encoder.patch-size 14).",
         data=DataConfig(
             path="data/navsim",
             synthetic=False,

@@ -82,7 +82,7 @@ def evaluate_run(args: EvaluateArgs) -> dict:
             f"{data.path} has no {args.split}/ split (manifest splits: "
             f"{sorted(manifest.get('splits', {}))})"
         )
-    _check_fits(config, manifest, manifest_path)
+    P.check_fits(config, manifest, manifest_path)
     for_data = dataclasses.replace(config, data=data)
     batch = min(args.batch_size or config.eval.batch_size, have)
     n = args.num_scenes or have
@@ -92,7 +92,8 @@ def evaluate_run(args: EvaluateArgs) -> dict:
         for_data, model=model, eval=dataclasses.replace(config.eval, batch_size=batch)
     )
     result = ev.evaluate_model(run, graphdef, state, n, desc=args.split, split=args.split,
-                               vlm_states=args.vlm_states)  # fmt: skip
+                               vlm_states=args.vlm_states,
+                               inputs=P.scene_inputs(run, config.model))  # fmt: skip
     name = args.split + (f"_stage{args.stage}" if args.stage else "")
     name += f"_vlm_{args.vlm_states}" if args.vlm_states != "own" else ""
     name += f"_ddim{steps}" if args.ddim_steps else ""
@@ -102,27 +103,6 @@ def evaluate_run(args: EvaluateArgs) -> dict:
     print(table)
     print(f"report: {folder / name}.md")
     return result.summary
-
-
-def _check_fits(config, manifest: dict, path: pathlib.Path) -> None:
-    """The data set's schema, BEV raster and VLM width are those the planner was built for."""
-    from cfjax.training.config import DataSetError, for_dataset
-    from cfjax.training.pipeline import check_schema_version
-
-    check_schema_version(manifest, path.parent)
-    try:
-        built = for_dataset(config.model, manifest)
-    except (KeyError, TypeError) as err:
-        raise DataSetError(
-            f"{path}: no world.bev.size / world.vlm_dim / bev_channels ({err})"
-        ) from None
-    for field in ("encoder", "scorer", "flow"):
-        if getattr(built, field) != getattr(config.model, field):
-            raise DataSetError(
-                f"{path} does not fit the planner: its BEV raster / channels / VLM width give "
-                f"model.{field} {getattr(built, field)}, the run was trained with "
-                f"{getattr(config.model, field)}; evaluate on a data set like the training one"
-            )
 
 
 class _UsageError(Exception):

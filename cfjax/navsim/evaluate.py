@@ -112,15 +112,18 @@ def evaluate_packed(
     batch_size: int = 16,
     split: str | None = None,
     times: str = "navsim",
+    inputs=None,
 ) -> dict:
     """Plan and score every scene of a packed split.
 
     planner: (graphdef, state) of a ChainFlow (`cfjax.models.chainflow.plan`, `num_steps`
-    DDIM steps), or None for constant velocity. Returns {"token" (N,), "poses" (N, 8, 3),
+    DDIM steps), or None for constant velocity. inputs: the shard groups the planner reads
+    (`cfjax.data.loader.SceneInputs`, `cfjax.training.pipeline.scene_inputs` of its run;
+    None: no VLM states, no cameras). Returns {"token" (N,), "poses" (N, 8, 3),
     each sub-score (N,), "near_reach" (N,), "failed" {token: why}, "skipped" {token: why},
     "split", "manifest"}; N counts the scored tokens.
     """
-    from cfjax.data.loader import PadConfig, make_iterator
+    from cfjax.data.loader import SceneInputs, make_iterator, pad_config
     from cfjax.data.navsim import read_packed_manifest, split_info
     from cfjax.training.evaluate import _plan_jit, constant_velocity
 
@@ -136,11 +139,12 @@ def evaluate_packed(
         raise ValueError(f"{data}: no split {split!r} (it has {splits})")
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"--batch-size: {batch_size!r}, wanted an integer >= 1")
-    pad = PadConfig(**nav["padding"], vlm_length=1)
+    inputs = SceneInputs(vlm=False) if inputs is None else inputs
+    pad = pad_config(manifest, read_vlm=bool(inputs.vlm))
     n_scenes = int(manifest["splits"][split]["scenes"])
     size = max(1, min(batch_size, n_scenes))
     it = make_iterator(os.path.join(data, split), size, pad=pad, shuffle=False, num_epochs=1,
-                       drop_remainder=False, on_bad_scene="skip")  # fmt: skip
+                       drop_remainder=False, on_bad_scene="skip", inputs=inputs)  # fmt: skip
     skipped = {t: "failed in the pack (see the packed set's failures.jsonl)"
                for t in split_info(manifest, split)["failed_tokens"]}  # fmt: skip
     for why in it.skipped_scenes:
@@ -253,23 +257,24 @@ def main(argv=None) -> int:
         splits = sorted(read_packed_manifest(args.data)["splits"])
         if args.split is not None and args.split not in splits:
             raise ValueError(f"{args.data}: no split {args.split!r} (it has {splits})")
-        planner, steps = None, 0
+        planner, steps, inputs = None, 0, None
         meta = {"method": "constant_velocity", "data": os.path.abspath(args.data),
                 "times": args.times}  # fmt: skip
         if args.run_dir is not None:
             import cfjax
-            from cfjax.experiments.evaluate import _check_fits
+            from cfjax.training.pipeline import check_fits, scene_inputs
 
             cfjax.enable_compilation_cache()
             graphdef, state, config = cfjax.load_planner(args.run_dir)
-            _check_fits(config, read_packed_manifest(args.data),
-                        Path(args.data) / "manifest.json")  # fmt: skip
+            check_fits(config, read_packed_manifest(args.data),
+                       Path(args.data) / "manifest.json")  # fmt: skip
+            inputs = scene_inputs(config, config.model)
             steps = args.ddim_steps or config.model.ddim_steps
             planner = (graphdef, state)
             meta.update(method=config.name, run_dir=os.path.abspath(args.run_dir),
                         ddim_steps=steps)  # fmt: skip
         result = evaluate_packed(args.data, planner, steps, args.batch_size, args.split,
-                                 args.times)  # fmt: skip
+                                 args.times, inputs)  # fmt: skip
         meta.update(split=result["split"],
                     tokens_sha256=result["manifest"]["navsim"]["splits"][result["split"]][
                         "tokens_sha256"])  # fmt: skip

@@ -17,10 +17,13 @@ import dataclasses
 import math
 import numbers
 import os
+from typing import Literal
 
 from cfjax.models.chainflow import ChainFlowConfig
 
 DEFAULT_DATA_PATH = "data/synth"
+SCENE_INPUTS = ("bev", "cameras")
+NUM_CAMERAS = 4  # the release's views: CAM_F0, CAM_B0, CAM_L0, CAM_R0
 
 
 def _flag(section: str, name: str) -> str:
@@ -98,6 +101,15 @@ class DataConfig:
     evaluation: the BEV-only ablation of a model that reads them."""
     skip_bad_scenes: bool = False
     """Leave out scenes that fail the schema checks (counted, reported); default: stop."""
+    scene_input: Literal["bev", "cameras"] = "bev"
+    """The encoder's input: "bev" (the BEV raster) or "cameras" (the 4 camera images of a
+    packed NAVSIM set's cam/ group, resized to --data.image-size)."""
+    image_size: tuple[int, int] = (672, 1148)
+    """(H, W) pixels each camera image is resized to (bicubic, as the release's
+    PIL resize((1148, 672))); the encoder's image size with --data.scene-input cameras."""
+    mask_vlm_pad_rows: bool = False
+    """Mark the VLM states' leading tokenizer-pad rows (vlm_pad_rows) invalid in vlm_mask;
+    default: every stored row valid, as the release."""
 
     def __post_init__(self):
         if not isinstance(self.path, str) or not self.path:
@@ -109,7 +121,13 @@ class DataConfig:
         _check_ints(self, "data", {"train_scenes": 1, "test_scenes": 1, "seed": 0,
                                    "bev_size": 8, "vlm_dim": 1, "num_threads": 0,
                                    "twin_pairs": 0})  # fmt: skip
-        _check_bools(self, "data", ("skip_bad_scenes", "withhold_vlm"))
+        _check_bools(self, "data", ("skip_bad_scenes", "withhold_vlm", "mask_vlm_pad_rows"))
+        _check_choice(self, "data", "scene_input", SCENE_INPUTS)
+        size = self.image_size
+        if not (isinstance(size, (tuple, list)) and len(size) == 2
+                and all(_is_int(v) and v >= 1 for v in size)):  # fmt: skip
+            raise ValueError(f"--data.image-size: got {size!r}, wanted two integers H W >= 1")
+        object.__setattr__(self, "image_size", (int(size[0]), int(size[1])))
 
     @property
     def on_bad_scene(self) -> str:
@@ -234,29 +252,46 @@ class DataSetError(ValueError):
 # Model fields set from the data set's manifest (`for_dataset`); the data set's identity is
 # compared on resume instead of them.
 DATA_FIELDS = frozenset({
-    "model.encoder.image_size", "model.encoder.in_channels", "model.flow.vlm_dim",
-    "model.scorer.vlm_dim",
+    "model.encoder.image_size", "model.encoder.in_channels", "model.encoder.num_views",
+    "model.flow.vlm_dim", "model.scorer.vlm_dim",
 })  # fmt: skip
 
 
-def for_dataset(model: ChainFlowConfig, manifest: dict) -> ChainFlowConfig:
+def for_dataset(
+    model: ChainFlowConfig, manifest: dict, data: DataConfig | None = None
+) -> ChainFlowConfig:
     """`model` for the data set of `manifest`: the BEV raster's channels (len(bev_channels))
-    and size (world.bev.size, square) as the encoder's input, the VLM width (world.vlm_dim)
-    as the scorer's and, with flow_context "vlm", the Flow's context width (with "bev" the
-    Flow reads the scene tokens, of width d_model)."""
+    and size (world.bev.size, square) as the encoder's input (with `data.scene_input`
+    "cameras": 4 views of data.image_size, 3 channels), the VLM width (world.vlm_dim) as the
+    scorer's and, with flow_context "vlm", the Flow's context width (with "bev" the Flow
+    reads the scene tokens, of width d_model)."""
     world = manifest["world"]
     channels = len(manifest["bev_channels"])
     size = int(world["bev"]["size"])
     vlm_dim = int(world["vlm_dim"])
     patch = model.encoder.patch_size
-    if size % patch:
+    cameras = data is not None and data.scene_input == "cameras"
+    if cameras:
+        h, w = data.image_size
+        if h % patch or w % patch:
+            raise DataSetError(
+                f"--data.image-size {h} {w} is not a multiple of the encoder's patch size "
+                f"{patch}; pass --model.encoder.patch-size 14 (the release's ViT-S/14 with "
+                f"--data.image-size 672 1148) or an image size that {patch} divides"
+            )
+    elif size % patch:
         raise DataSetError(
             f"the data set's BEV size {size} is not a multiple of the encoder's patch size "
             f"{patch}; use a data set whose --data.bev-size is a multiple of {patch}, or set "
             "--model.encoder.patch-size to a divisor of it"
         )
     d = model.encoder.d_model
-    encoder = dataclasses.replace(model.encoder, image_size=(size, size), in_channels=channels)
+    if cameras:
+        encoder = dataclasses.replace(model.encoder, image_size=tuple(data.image_size),
+                                      in_channels=3, num_views=NUM_CAMERAS)  # fmt: skip
+    else:
+        encoder = dataclasses.replace(model.encoder, image_size=(size, size),
+                                      in_channels=channels)  # fmt: skip
     flow = dataclasses.replace(model.flow, vlm_dim=d if model.flow_context == "bev" else vlm_dim)
     scorer = dataclasses.replace(model.scorer, vlm_dim=vlm_dim)
     return dataclasses.replace(model, encoder=encoder, flow=flow, scorer=scorer)

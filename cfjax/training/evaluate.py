@@ -29,6 +29,7 @@ from cfjax.metrics.pdm import pdm_score
 from cfjax.metrics.scene import PDMScene
 
 if TYPE_CHECKING:
+    from cfjax.data.loader import SceneInputs
     from cfjax.training.config import RunConfig
 
 SUBSCORES = ("pdms", "nc", "dac", "ttc", "ep", "comfort", "ddc")
@@ -142,15 +143,24 @@ def eval_scene_count(num_scenes: int, batch_size: int, available: int) -> int:
     return min(-(-num_scenes // batch_size), available // batch_size) * batch_size
 
 
-def test_batches(config: RunConfig, num_scenes: int, split: str = "test") -> Iterator[dict]:
+def test_batches(
+    config: RunConfig, num_scenes: int, split: str = "test", inputs: SceneInputs | None = None
+) -> Iterator[dict]:
     """Unshuffled batches of a split (default test/) covering its first `num_scenes` scenes
-    (last batch dropped if partial, so every batch has the static shape)."""
+    (last batch dropped if partial, so every batch has the static shape). inputs: the shard
+    groups to read (VLM states, cameras); None: what `config.model` reads
+    (`cfjax.training.pipeline.scene_inputs`)."""
     from cfjax.data.loader import make_iterator
 
+    if inputs is None:
+        from cfjax.training.pipeline import scene_inputs
+
+        inputs = scene_inputs(config, config.model)
     path = pathlib.Path(config.data.path) / split
     it = make_iterator(
         str(path), config.eval.batch_size, shuffle=False, num_epochs=1, drop_remainder=True,
         on_bad_scene=config.data.on_bad_scene, withhold_vlm=config.data.withhold_vlm,
+        inputs=inputs,
     )  # fmt: skip
     n = 0
     for batch in it:
@@ -251,16 +261,19 @@ def evaluate_model(
     desc: str = "eval",
     split: str = "test",
     vlm_states: str = "own",
+    inputs: SceneInputs | None = None,
 ) -> Evaluation:
     """PDMS and sub-scores of `plan` (with `num_steps` DDIM steps, default
     `config.model.ddim_steps`) over the first `num_scenes` scenes of `split`, plus up to
     `keep_examples` planned scenes to draw. On a data set with the semantic facts the
     extended columns are scored too; on the twin split, each plan's decision
     (`cfjax.world.semantics.decision_correct`). vlm_states: "own", or the probes
-    "shuffled" / "withheld" of `probe_vlm_states`."""
+    "shuffled" / "withheld" of `probe_vlm_states`. inputs: the shard groups to read
+    (`test_batches`)."""
     num_steps = num_steps or config.model.ddim_steps
     scores, ids, examples = [], [], []
-    batches = probe_vlm_states(list(test_batches(config, num_scenes, split)), vlm_states)
+    batches = list(test_batches(config, num_scenes, split, inputs))
+    batches = probe_vlm_states(batches, vlm_states)
     for batch in tqdm(batches, desc=desc, leave=False, disable=jax.process_index() != 0):
         dev = _planning_batch(batch)
         out = _plan_jit(graphdef, state, dev, num_steps)

@@ -22,7 +22,7 @@ from collections.abc import Callable
 import jax
 from flax import nnx
 
-from cfjax.data.loader import make_iterator, pad_config
+from cfjax.data.loader import SceneInputs, make_iterator, pad_config
 from cfjax.models import chainflow as cf
 from cfjax.training import checkpoints as ck
 from cfjax.training import evaluate as ev
@@ -188,7 +188,8 @@ def check_dataset(config: RunConfig, manifest: dict) -> None:
     if not manifest.get("bev_channels"):
         raise DataSetError(f"{path / 'manifest.json'} lists no bev_channels")
     check_vlm_states(config, manifest, path)
-    for_dataset(config.model, manifest)  # the encoder's patch size must divide the raster
+    check_cameras(config, manifest, path)
+    for_dataset(config.model, manifest, config.data)  # the patch size must divide the input
     n = eval_scene_count(e.num_scenes, e.batch_size, scenes["test"])
     if n != e.num_scenes:
         warnings.warn(
@@ -215,6 +216,53 @@ def check_vlm_states(config: RunConfig, manifest: dict, path: pathlib.Path) -> N
         )
 
 
+def check_cameras(config: RunConfig, manifest: dict, path: pathlib.Path) -> None:
+    """--data.scene-input cameras needs a set with the `cam/` shard group."""
+    if config.data.scene_input != "cameras":
+        return
+    groups = manifest.get("shard_groups") or []
+    if "cam" not in groups:
+        raise DataSetError(
+            f"{path / 'manifest.json'} holds no camera images (shard groups {list(groups)}), "
+            "but --data.scene-input is cameras; pass --data.scene-input bev, or pack the set "
+            "from a staging export with the cam group"
+        )
+
+
+def check_fits(config: RunConfig, manifest: dict, path: pathlib.Path) -> None:
+    """A trained planner (`config` from its run folder) fits the data set of `manifest` (at
+    `path`, its manifest.json): the schema, the input (BEV raster or cameras, as the run's
+    --data.scene-input), the VLM width and the shard groups are those it was built for."""
+    from cfjax.training.config import for_dataset
+
+    check_schema_version(manifest, path.parent)
+    try:
+        built = for_dataset(config.model, manifest, config.data)
+    except (KeyError, TypeError) as err:
+        raise DataSetError(f"{path}: no world.bev.size / world.vlm_dim / bev_channels "
+                           f"({err})") from None  # fmt: skip
+    for field in ("encoder", "scorer", "flow"):
+        if getattr(built, field) != getattr(config.model, field):
+            raise DataSetError(
+                f"{path} does not fit the planner: its BEV raster / channels / cameras / VLM "
+                f"width give model.{field} {getattr(built, field)}, the run was trained with "
+                f"{getattr(config.model, field)}; evaluate on a data set like the training one"
+            )
+    check_cameras(config, manifest, path.parent)
+    check_vlm_states(config, manifest, path.parent)
+
+
+def scene_inputs(config: RunConfig, model: cf.ChainFlowConfig) -> SceneInputs:
+    """What the loader reads for `model` (one stage's): the `vlm/` group only when the model
+    reads VLM states (a Flow on "vlm" / "bev+vlm", or the scorer's serial VLM context), the
+    `cam/` group with --data.scene-input cameras."""
+    reads_vlm = (model.use_flow and model.flow_context != "bev") or bool(
+        model.scorer.serial_vlm_context
+    )
+    cameras = config.data.image_size if config.data.scene_input == "cameras" else None
+    return SceneInputs(vlm=reads_vlm, cameras=cameras, mask_vlm_pad=config.data.mask_vlm_pad_rows)
+
+
 def _largest_divisor_at_most(n: int, cap: int) -> int:
     return max(d for d in range(1, min(n, cap) + 1) if n % d == 0)
 
@@ -234,6 +282,8 @@ def stage_identity(config: RunConfig, manifest: dict, stage: int) -> dict:
         "bev_channels": manifest.get("bev_channels"),
         "vlm_dim": world.get("vlm_dim"),
     }
+    if manifest.get("shard_groups"):  # absent for sets without groups: old identities hold
+        dataset["shard_groups"] = list(manifest["shard_groups"])
     return {"stage": stage, "fields": determining_fields(config, stage), "dataset": dataset}
 
 
@@ -252,20 +302,22 @@ def _stage_spec(
     process, count = jax.process_index(), jax.process_count()
     if t.batch_size % count:
         raise ValueError(f"--train.batch-size {t.batch_size} not divisible by {count} processes")
+    inputs = scene_inputs(config, model_cfg)
 
     def make_data():
         return make_iterator(
             str(pathlib.Path(config.data.path) / "train"), t.batch_size // count,
             seed=t.seed + stage, shard_index=process, shard_count=count,
             num_threads=config.data.num_threads, on_bad_scene=config.data.on_bad_scene,
-            withhold_vlm=config.data.withhold_vlm, pad=pad_config(manifest or {}),
+            withhold_vlm=config.data.withhold_vlm, inputs=inputs,
+            pad=pad_config(manifest or {}, read_vlm=bool(inputs.vlm)),
         )  # fmt: skip
 
     def validate(graphdef, params, frozen):
         state = nnx.merge_state(params, frozen)
         n = min(config.eval.num_scenes, 4 * config.eval.batch_size)
         summary = ev.evaluate_model(
-            config, graphdef, state, n, desc=f"validate stage {stage}"
+            config, graphdef, state, n, desc=f"validate stage {stage}", inputs=inputs
         ).summary
         return {"val_pdms": summary["pdms"], **{f"val_{k}": v for k, v in summary.items()}}
 
@@ -311,7 +363,7 @@ def train_stages(
 ) -> tuple[loop.StageResult, loop.StageResult | None, cf.ChainFlowConfig]:
     """Stage I (unless given), then stage II if the model has a Flow. Returns both results
     and the model config for the data set (`for_dataset`)."""
-    model_cfg = for_dataset(config.model, manifest)
+    model_cfg = for_dataset(config.model, manifest, config.data)
     cfg1 = dataclasses.replace(model_cfg, use_flow=False)
     kw = {"manifest": manifest, "allow_config_change": config.allow_config_change}
     if stage_one is None:
@@ -376,7 +428,7 @@ def write_config(run_dir: pathlib.Path, config: RunConfig, manifest: dict) -> No
     """The run folder's config.json (process 0): `config` with the model as built for the
     data set (`for_dataset`), what `load_planner` rebuilds the model from."""
     if jax.process_index() == 0:
-        built = dataclasses.replace(config, model=for_dataset(config.model, manifest))
+        built = dataclasses.replace(config, model=for_dataset(config.model, manifest, config.data))
         pathlib.Path(run_dir).mkdir(parents=True, exist_ok=True)
         ck.save_json(pathlib.Path(run_dir) / "config.json", dataclasses.asdict(built))
 
@@ -385,12 +437,14 @@ def train_and_evaluate(config: RunConfig) -> dict:
     """Train both stages of `config`, evaluate on the test split, write the report
     (eval.json, eval.md, pictures/). Returns {config.name: summary}."""
     run_dir, manifest = prepare(config)
-    stage_one, stage_two, _ = train_stages(config, run_dir, manifest, None)
+    stage_one, stage_two, model_cfg = train_stages(config, run_dir, manifest, None)
     final = stage_two or stage_one
+    final_cfg = model_cfg if stage_two else dataclasses.replace(model_cfg, use_flow=False)
     state = nnx.merge_state(final.params, final.frozen)
     result = ev.evaluate_model(
         config, final.graphdef, state, config.eval.num_scenes,
         keep_examples=config.eval.num_pictures, desc="test",
+        inputs=scene_inputs(config, final_cfg),
     )  # fmt: skip
     results = {config.name: result.summary}
     if jax.process_index() == 0:
