@@ -135,6 +135,14 @@ def test_round_trip_every_field(packed):
         want_status = np.concatenate([[0, 0, 0], st["ego_velocity"][3], st["ego_acceleration"][3],
                                       st["driving_command"][3]])  # fmt: skip
         np.testing.assert_array_equal(rec["ego_status"], want_status.astype(np.float32))
+        # Ego history: frames 0..3 in the same layout, poses in the frame-3 frame; row 3 is
+        # ego_status (frame 3's pose in its own frame is exactly 0).
+        np.testing.assert_array_equal(rec["ego_history"][3], rec["ego_status"])
+        np.testing.assert_array_equal(rec["ego_history"][:, :3],
+                                      st["history_poses"].astype(np.float32))  # fmt: skip
+        np.testing.assert_array_equal(rec["ego_history"][:, 5:7],
+                                      st["ego_acceleration"].astype(np.float32))  # fmt: skip
+        np.testing.assert_array_equal(rec["ego_history"][:, 7:], st["driving_command"])
         np.testing.assert_array_equal(rec["initial_state"][:3], 0)
         np.testing.assert_array_equal(rec["initial_state"][3:], ego[3:].astype(np.float32))
         # Expert: the log's, equal to navsim's Scene.get_future_trajectory (fixture copy).

@@ -701,8 +701,8 @@ def pad_scene(rec: dict, pad: PadConfig, bev_size: int, vlm_dim: int | None = No
 
 def _navsim_extras(rec: dict, pad: PadConfig, n_poly: int) -> dict:
     """The `navsim` field group of a record, padded (absent for synthetic-world records):
-    token (16,) uint8, timestamp_us int64, polygon_object (P,) int32 (-1 for padding rings)
-    and reference_states (41, 11) float32."""
+    token (16,) uint8, timestamp_us int64, polygon_object (P,) int32 (-1 for padding rings),
+    reference_states (41, 11) and ego_history (4, 11) float32."""
     if "polygon_object" not in rec:
         return {}
     obj = np.full(pad.polygons, -1, np.int32)
@@ -712,6 +712,7 @@ def _navsim_extras(rec: dict, pad: PadConfig, n_poly: int) -> dict:
         "timestamp_us": np.int64(rec["timestamp_us"]),
         "polygon_object": obj,
         "reference_states": rec["reference_states"].astype(np.float32),
+        "ego_history": rec["ego_history"].astype(np.float32),
     }
 
 

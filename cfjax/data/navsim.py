@@ -91,7 +91,7 @@ from cfjax.data.schema import (
 from cfjax.data.shards import write_shard
 from cfjax.metrics.scene import AGENT_TYPES, NUM_OBSERVATION_STEPS, MapLayer, ObjectType
 
-PACK_VERSION = 2  # 2: several splits per set (navsim.splits)
+PACK_VERSION = 3  # 2: several splits per set (navsim.splits); 3: ego_history
 SCENE_TYPE_NAVSIM = 5  # world scene types are 0 .. 4
 GROUPS = ("navsim",)
 DEFAULT_REACH = 150.0  # m
@@ -636,6 +636,7 @@ def build_record(rec: dict, path: str, token: str, scene_id: int, reach: float =
         "timestamp_us": np.int64(rec["timestamp_us"]),
         "polygon_object": obj,
         "reference_states": ref_states.astype(f32),
+        "ego_history": ego_history(rec).astype(f32),
     }
     for name, value in record.items():
         if np.asarray(value).dtype.kind == "f" and not np.all(np.isfinite(np.asarray(value))):
@@ -646,6 +647,17 @@ def build_record(rec: dict, path: str, token: str, scene_id: int, reach: float =
         "agents": a, "agents_dropped": int(far.sum()),
     }  # fmt: skip
     return record, reduced
+
+
+def ego_history(rec: dict) -> np.ndarray:
+    """(4, 11) float64: frames 0..3 of a staging scene in the `ego_status` layout, [x, y,
+    heading (the frame's pose in the frame-3 rear-axle frame), vx, vy, ax, ay, command
+    one-hot (4)], as the release's ego feature per history frame (its `full_history_status`
+    option). Row 3 is `ego_status` itself: frame 3's own pose is (0, 0, 0)."""
+    return np.concatenate([
+        rec["history_poses"].astype(np.float64), rec["ego_velocity"].astype(np.float64),
+        rec["ego_acceleration"].astype(np.float64), rec["driving_command"].astype(np.float64),
+    ], axis=-1)  # fmt: skip
 
 
 def _history_boxes(rec: dict) -> np.ndarray:

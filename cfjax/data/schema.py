@@ -119,6 +119,13 @@ NAVSIM_FIELDS: tuple[Field, ...] = (
         (41, 11),
         "PDM-Closed reference 0..4 s at 0.1 s, StateIndex columns, poses in the ego frame",
     ),
+    Field(
+        "ego_history",
+        "float32",
+        (4, 11),
+        "frames 0..3 (3 = now) in the ego_status layout: pose in the frame-3 ego frame, "
+        "velocity, acceleration, command one-hot; row 3 equals ego_status",
+    ),
 )
 # Shard groups: fields stored in shards of their own (OUT/<split>/<group>/shard_*.cfs, beside
 # the core shards OUT/<split>/shard_*.cfs, same partition and record order), so a loader that
