@@ -259,7 +259,7 @@ def pdm_score(
     reference_states: PDM-Closed's own 41 states (0 .. 4 s at 0.1 s, the scene's frame), as
     a NAVSIM metric cache stores them; given, they are tracked as navsim tracks its proposal
     0, instead of simulating `scenes.reference_poses` (8 poses, which move the reference's
-    progress, and so every candidate's EP, by ~1e-4).
+    progress, and so every candidate's EP, by up to 3.4e-3 on the bridge fixture).
     """
     if candidates.ndim != 4 or candidates.shape[-2:] != (8, 3):
         raise ValueError(f"pdm_score: candidates must be (B, K, 8, 3), got {candidates.shape}")
