@@ -3,6 +3,7 @@
     python navsim_bridge/export.py --logs $OPENSCENE_DATA_ROOT/navsim_logs/test \
         --metric-cache $NAVSIM_EXP_ROOT/metric_cache --split navtest --out STAGING \
         [--vlm-cache VLM_CACHE] [--sensor-blobs $OPENSCENE_DATA_ROOT/sensor_blobs/test]
+        [--maps $NUPLAN_MAPS_ROOT [--map-version nuplan-maps-v1.0] [--map-radius 213]]
 
 Environment: the one `setup_env.sh` builds (Python 3.11, numpy 1.23.5, navsim v1.1 and
 nuplan-devkit on the path). cfjax reads the output with numpy >= 2 (`allow_pickle=False`).
@@ -30,23 +31,47 @@ named `{i:05d}/<name>`:
 - with `--sensor-blobs DIR` (group "cam"), frame 3's cameras [CAM_F0, CAM_B0, CAM_L0, CAM_R0]
   from `DIR/<cams[ch]["data_path"]>`: `camera_jpeg` uint8 (NJ,) (the original files,
   concatenated), `camera_jpeg_size` int32 (4,), `camera_intrinsics` float32 (4, 3, 3),
-  `camera_sensor2lidar` float32 (4, 4, 4).
-`staging_inputs.py` (numpy only) defines and builds the two optional groups' arrays.
+  `camera_sensor2lidar` float32 (4, 4, 4);
+- with `--maps DIR` (group "map"; DIR is NUPLAN_MAPS_ROOT), the LANE and LANE_CONNECTOR
+  objects near the frame-3 ego in the global frame, float64, sorted by (id, layer):
+  `map_lane_ids` (M,), `map_lane_layer` int32 (M,), `map_lane_num_points` int32 (M,),
+  `map_lane_baseline` (V, 3) (`baseline_path.discrete_path` x, y, heading, every vertex),
+  `map_lane_speed_limit_mps` (M,) (NaN where nuPlan has none), `map_query_xy` (2,),
+  `map_query_radius` ().
+`staging_inputs.py` (numpy only) defines and builds the optional groups' arrays.
+
+The map is opened the way navsim v1.1 opens it for the metric cache (`NavSimScenario.map_api`):
+frame 3's `map_location` ("las_vegas" read as "us-nv-las-vegas-strip", as NavSimScenario
+does; then one of nuPlan's MAP_LOCATIONS), `get_maps_api(DIR, --map-version, location)`
+(nuPlan's map_factory, looked up in navsim's navsim_scenario module, lru-cached), then
+`get_proximal_map_objects(Point2D(x, y), --map-radius, [LANE, LANE_CONNECTOR])` at the frame-3
+ego rear axle (navsim's `EgoStatus.ego_pose`). nuPlan selects every object whose polygon
+meets the axis-aligned square [x +- r] x [y +- r]; the default r = 213 m >= 150 m x sqrt(2)
+holds the pack's default reach box (+-150 m in the ego frame) at any heading, and the pack
+checks that per scene. Before nuPlan is called, the exporter checks the files nuPlan will
+read, so that a failure names them: DIR/<version>.json (the map versions) and
+DIR/<location>/<map version>/map.gpkg. nuPlan's GPKGMapsDB opens all four locations' files
+and creates DIR/.maplocks, so DIR must be writable and hold all four maps.
 
 Sizes per scene of the optional groups: "vlm" 2 L D bytes = 8.6 MB for the official
-(2800, 1536); "cam" the 4 original JPEGs, ~1 MB for 1920 x 1080 (an estimate). A 256-scene
+(2800, 1536); "cam" the 4 original JPEGs, ~1 MB for 1920 x 1080 (an estimate); "map" 24 bytes
+a baseline vertex plus ~30 a lane (15 KB on the fixture's fake map; not measured on a real
+nuPlan map, where it grows with the lanes in the 2r x 2r square). A 256-scene
 shard with both is ~2.5 GB on disk. A shard is streamed into its zip one scene at a time, so
 the exporter holds one scene's arrays, not a shard's (a smaller --shard-size gives smaller
 files, not less memory).
 
 A shard is written to a temporary name and renamed, so a file that exists is complete; a rerun
 skips shards whose file loads, has this exporter version, lists the expected tokens and holds
-every group now requested (a shard written without `--vlm-cache` is redone when it is given).
-A scene that fails at a stage (log, metric_cache, vlm, camera) is left out of its shard and
+every group now requested (a shard written without `--vlm-cache` or `--maps` is redone when it
+is given; one with other `--map-version` / `--map-radius` values too).
+A scene that fails at a stage (log, metric_cache, vlm, camera, map) is left out of its shard and
 appended to `OUT/failures.jsonl` (token, stage, file, field, error, traceback); the run prints
 N, the exported and the failed count, and `OUT/manifest.json` records the commits, the split,
 the SHA-256 of the token list, the optional groups, the VLM (L, D), the shards and every
-failed token.
+failed token. A map failure (stage "map") names the file (the versions json, the map.gpkg,
+or the log for an unknown `map_location`) and the field (`map_location`, `map_version`, or
+the object, e.g. `LANE[20003].baseline_path.discrete_path`).
 """
 
 from __future__ import annotations
@@ -70,9 +95,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # staging_inputs.py si
 import staging_inputs as SI  # noqa: E402
 
 # 2: optional groups "vlm" / "cam", per-shard `groups`, shards streamed scene by scene.
-EXPORTER_VERSION = 2
-STAGES = ("log", "metric_cache", "vlm", "camera")
-OPTIONAL_GROUPS = ("vlm", "cam")
+# 3: optional group "map" (lane baselines, speed limits), per-shard `map_params`.
+EXPORTER_VERSION = 3
+STAGES = ("log", "metric_cache", "map", "vlm", "camera")
+OPTIONAL_GROUPS = ("vlm", "cam", "map")
 VLM_KEYS = {"history_trajectory": (4, 3), "high_command_one_hot": (4,),
             "last_hidden_state": None, "status_feature": (8,)}  # fmt: skip
 
@@ -266,6 +292,102 @@ def export_metric_cache(token: str, path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+# --------------------------------------------------------------------------- map stage
+
+# nuPlan's map objects a scene's lanes come from, in this order (SemanticMapLayer names).
+MAP_OBJECT_LAYERS = ("LANE", "LANE_CONNECTOR")
+_MAPS: dict[tuple, object] = {}  # (root, version, location) -> map API, or the error it raised
+
+
+def map_location(token: str, frame3: dict, log_file: str) -> str:
+    """Frame 3's `map_location` as navsim's NavSimScenario names it: "las_vegas" is
+    "us-nv-las-vegas-strip"; anything else must be one of nuPlan's MAP_LOCATIONS."""
+    from nuplan.database.maps_db.gpkg_mapsdb import MAP_LOCATIONS
+
+    name = frame3.get("map_location")
+    if not isinstance(name, str):
+        raise ExportError(token, "map", log_file, f"frame 3 has map_location {name!r}",
+                          "map_location")  # fmt: skip
+    name = "us-nv-las-vegas-strip" if name == "las_vegas" else name
+    if name not in MAP_LOCATIONS:
+        raise ExportError(token, "map", log_file, f"unknown map {name!r} (nuPlan has "
+                          f"{sorted(MAP_LOCATIONS)})", "map_location")  # fmt: skip
+    return name
+
+
+def map_file(token: str, root: Path, version: str, location: str) -> Path:
+    """DIR/<location>/<version of that map>/map.gpkg, the file nuPlan's GPKGMapsDB reads
+    (its versions come from DIR/<version>.json); raises ExportError if either is missing."""
+    meta_path = root / f"{version}.json"
+    if not meta_path.is_file():
+        raise ExportError(token, "map", str(meta_path), f"no map versions file: --maps must be "
+                          f"NUPLAN_MAPS_ROOT, holding {version}.json (--map-version)",
+                          "map_version")  # fmt: skip
+    try:
+        meta = json.loads(meta_path.read_text())
+        sub = str(meta[location]["version"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ExportError(token, "map", str(meta_path), f"lists no version of map {location!r} "
+                          f"({e!r})", "map_location") from e  # fmt: skip
+    path = root / location / sub / "map.gpkg"
+    if not path.is_file():
+        raise ExportError(token, "map", str(path), f"missing map file of {location!r}",
+                          "map_location")  # fmt: skip
+    return path
+
+
+def open_map(token: str, root: Path, version: str, location: str, path: Path):
+    """The map API navsim's NavSimScenario uses. A failure is kept, so a broken maps folder
+    fails each scene at once instead of re-reading the four maps for every scene."""
+    from navsim.planning.scenario_builder import navsim_scenario
+
+    key = (str(root), version, location)
+    if key not in _MAPS:
+        try:
+            _MAPS[key] = navsim_scenario.get_maps_api(str(root), version, location)
+        except Exception as e:  # noqa: BLE001 - any nuPlan / GDAL error: the map is unusable
+            _MAPS[key] = e
+    if isinstance(_MAPS[key], Exception):
+        e = _MAPS[key]
+        raise ExportError(token, "map", str(path), f"nuPlan cannot open map {location!r} "
+                          f"({type(e).__name__}: {e})", "map_location") from e  # fmt: skip
+    return _MAPS[key]
+
+
+def export_map(token: str, frames: list[dict], args, log_file: str) -> dict[str, np.ndarray]:
+    """The "map" group of one scene (staging_inputs.map_arrays), read from the nuPlan map."""
+    from navsim.common.dataclasses import Scene
+    from nuplan.common.actor_state.state_representation import Point2D
+    from nuplan.common.maps.maps_datatypes import SemanticMapLayer
+
+    location = map_location(token, frames[3], log_file)
+    path = map_file(token, args.maps, args.map_version, location)
+    map_api = open_map(token, args.maps, args.map_version, location, path)
+    pose = np.asarray(Scene._build_ego_status(frames[3]).ego_pose, np.float64)  # rear axle
+    layers = [SemanticMapLayer[name] for name in MAP_OBJECT_LAYERS]
+    try:
+        found = map_api.get_proximal_map_objects(Point2D(pose[0], pose[1]), args.map_radius,
+                                                 layers)  # fmt: skip
+    except Exception as e:  # noqa: BLE001 - a broken layer of the gpkg file
+        why = f"get_proximal_map_objects failed ({type(e).__name__}: {e})"
+        raise ExportError(token, "map", str(path), why, "get_proximal_map_objects") from e
+    lanes = []
+    for layer in layers:
+        for obj in found.get(layer, []):
+            oid = str(getattr(obj, "id", "?"))
+            field = f"{layer.name}[{oid}].baseline_path.discrete_path"
+            try:
+                # the StateSE2 values as they are (Python floats: exact in float64)
+                xyh = [(s.x, s.y, s.heading) for s in obj.baseline_path.discrete_path]
+                field = f"{layer.name}[{oid}].speed_limit_mps"
+                limit = obj.speed_limit_mps
+            except Exception as e:  # noqa: BLE001 - a broken map object
+                why = f"unreadable ({type(e).__name__}: {e})"
+                raise ExportError(token, "map", str(path), why, field) from e
+            lanes.append((oid, int(layer.value), xyh, limit))
+    return SI.map_arrays(token, lanes, pose[:2], args.map_radius, str(path))
+
+
 # --------------------------------------------------------------------------- vlm stage
 
 
@@ -325,19 +447,29 @@ def requested_groups(args) -> list[str]:
     """The data groups a run writes: "log" always, then those its options ask for."""
     return (["log"] + ["metric_cache"] * (args.metric_cache is not None)
             + ["vlm"] * (args.vlm_cache is not None)
-            + ["cam"] * (args.sensor_blobs is not None))  # fmt: skip
+            + ["cam"] * (args.sensor_blobs is not None)
+            + ["map"] * (args.maps is not None))  # fmt: skip
 
 
-def shard_ok(path: Path, tokens: list[str], groups: list[str]) -> bool:
+def map_params(args) -> list[str]:
+    """What the "map" group's content depends on beyond the map files: [version, radius]."""
+    return [args.map_version, repr(float(args.map_radius))] if args.maps is not None else []
+
+
+def shard_ok(path: Path, tokens: list[str], groups: list[str], params: list[str] = ()) -> bool:
     """A staging shard that exists, loads, has this exporter version, lists exactly the
-    expected tokens (+ failed) and holds every group in `groups` (it may hold more)."""
+    expected tokens (+ failed) and holds every group in `groups` (it may hold more), the
+    "map" group with the requested `map_params`."""
     try:
         with np.load(path, allow_pickle=False) as z:
             got = [str(t) for t in z["tokens"]] + [str(t) for t in z["failed_tokens"]]
             version = int(z["exporter_version"])
             have = {str(g) for g in z["groups"]}
+            have_params = [str(v) for v in z["map_params"]] if "map_params" in z.files else []
     except (OSError, ValueError, KeyError, zipfile.BadZipFile):
         return False
+    if "map" in groups and have_params != list(params):
+        return False  # another map version or query radius
     return version == EXPORTER_VERSION and sorted(got) == sorted(tokens) and set(groups) <= have
 
 
@@ -379,6 +511,9 @@ def export_scene(token: str, frames: list[dict], args, stage: list[str]) -> dict
                    f"{int(rec['timestamp_us'])} us")  # fmt: skip
             raise ExportError(token, stage[0], str(path), why, "ego_state.time_point")
         rec.update(mc)
+    if args.maps is not None:
+        stage[0] = "map"
+        rec.update(export_map(token, frames, args, log_file))
     if args.vlm_cache is not None:
         stage[0] = "vlm"
         path = vlm_path(args.vlm_cache, str(rec["log_name"]), token)
@@ -405,7 +540,7 @@ def shard_entry(path, tokens, failed, resumed, groups, shapes) -> dict:
 def export_shard(k: int, tokens: list[str], scenes: dict, args, failures) -> dict:
     path = args.out / f"shard_{k:05d}.npz"
     groups = requested_groups(args)
-    if shard_ok(path, tokens, groups):
+    if shard_ok(path, tokens, groups, map_params(args)):
         with np.load(path, allow_pickle=False) as z:
             failed = [str(t) for t in z["failed_tokens"]]
             have = [str(g) for g in z["groups"]]
@@ -439,6 +574,8 @@ def export_shard(k: int, tokens: list[str], scenes: dict, args, failures) -> dic
         writer.add("groups", np.array(groups, dtype=str))
         if args.vlm_cache is not None:  # (n, 2) L, D per exported scene: the manifest's record
             writer.add("vlm_hidden_shapes", np.array(shapes, np.int64).reshape(-1, 2))
+        if args.maps is not None:
+            writer.add("map_params", np.array(map_params(args), dtype=str))
     except BaseException:
         writer.abort()
         raise
@@ -470,6 +607,16 @@ def main(argv=None) -> int:
     p.add_argument("--sensor-blobs", type=Path,
                    help="sensor_blobs/<data_split> folder: frame 3's four cameras as JPEG files "
                    "(group 'cam')")  # fmt: skip
+    g = p.add_argument_group("map", "lane baselines and speed limits from the nuPlan map "
+                             "(group 'map')")  # fmt: skip
+    g.add_argument("--maps", type=Path, help="NUPLAN_MAPS_ROOT: holds <map-version>.json and "
+                   "<location>/<version>/map.gpkg")  # fmt: skip
+    g.add_argument("--map-version", default=SI.DEFAULT_MAP_VERSION,
+                   help=f"map version (default {SI.DEFAULT_MAP_VERSION}, navsim's)")  # fmt: skip
+    g.add_argument("--map-radius", type=float, default=SI.DEFAULT_MAP_RADIUS,
+                   help="half side [m] of the global square around the frame-3 ego whose lanes "
+                   f"are exported (default {SI.DEFAULT_MAP_RADIUS:g}: covers the pack's +-150 m "
+                   "reach box at any heading)")  # fmt: skip
     args = p.parse_args(argv)
     if args.vlm_cache is not None:
         require_torch()
@@ -477,6 +624,10 @@ def main(argv=None) -> int:
             p.error(f"--vlm-cache {args.vlm_cache}: not a folder")
     if args.sensor_blobs is not None and not args.sensor_blobs.is_dir():
         p.error(f"--sensor-blobs {args.sensor_blobs}: not a folder")
+    if args.maps is not None and not args.maps.is_dir():
+        p.error(f"--maps {args.maps}: not a folder (NUPLAN_MAPS_ROOT)")
+    if not (np.isfinite(args.map_radius) and args.map_radius > 0):
+        p.error(f"--map-radius {args.map_radius}: wanted a positive number of metres")
     args.out.mkdir(parents=True, exist_ok=True)
     want = None
     if args.tokens:
@@ -493,6 +644,11 @@ def main(argv=None) -> int:
                   for k, lo in enumerate(range(0, len(tokens), args.shard_size))]  # fmt: skip
     failed = sorted({t for s in shards for t in s["failed"]} | set(not_found))
     vlm_shapes = sorted({tuple(s) for sh in shards for s in sh["vlm_hidden_shapes"]})
+    maps = None
+    if args.maps is not None:
+        maps = {"root": str(args.maps), "version": args.map_version,
+                "query_radius_m": float(args.map_radius), "layers": list(MAP_OBJECT_LAYERS),
+                "query": "get_proximal_map_objects at the frame-3 ego rear axle"}  # fmt: skip
     manifest = {
         "exporter_version": EXPORTER_VERSION,
         "split": args.split,
@@ -509,6 +665,7 @@ def main(argv=None) -> int:
         "vlm_hidden_shapes": [list(s) for s in vlm_shapes],
         "vlm_dim": args.vlm_dim if args.vlm_cache is not None else None,
         "camera_order": list(SI.CAMERAS) if args.sensor_blobs is not None else None,
+        "maps": maps,
         "written_at_unix": time.time(),
     }
     tmp = args.out / "manifest.json.tmp"

@@ -1,8 +1,8 @@
-"""The staging arrays of the two optional exporter groups: VLM hidden state and cameras.
+"""The staging arrays of the optional exporter groups: VLM hidden state, cameras, map lanes.
 
-Pure numpy (no navsim, no torch): `export.py` calls `staging_inputs` for every scene, and
-cfjax-side tests call the same function to build fake staging files, so the format is defined
-here once. Import it with numpy alone (any numpy >= 1.23).
+Pure numpy (no navsim, no torch): `export.py` calls `staging_inputs` / `map_arrays` for every
+scene, and cfjax-side tests call the same functions to build fake staging files, so the format
+is defined here once. Import it with numpy alone (any numpy >= 1.23).
 
 Arrays per scene (stored in a staging shard as `{i:05d}/<name>`, like the other arrays):
 
@@ -28,13 +28,30 @@ group "cam" (frame 3, the current frame, of the 14-frame scene):
 Files: `<sensor_blobs>/<cams[ch]["data_path"]>`. A real scene's 4 originals: ~1 MB (an
 estimate for 1920 x 1080 JPEGs, not measured here).
 
-Every error is an `InputError` naming the file, token, stage ("vlm" / "camera") and field.
+group "map" (nuPlan map API, `--maps`; global frame, float64, as the map holds it): the LANE
+and LANE_CONNECTOR objects of `get_proximal_map_objects(frame-3 ego (x, y), radius)`, i.e.
+every object whose polygon meets the axis-aligned square [x +- radius] x [y +- radius], sorted
+by (id, layer) so the file is deterministic. M objects, V baseline vertices in all:
+- `map_lane_ids` str (M,): the map object ids (`MapObject.id`);
+- `map_lane_layer` int32 (M,): nuPlan `SemanticMapLayer` value, LANE 0 or LANE_CONNECTOR 11
+  (`MAP_LAYERS`); ids are unique per layer, not across layers;
+- `map_lane_num_points` int32 (M,): vertices of each baseline (>= 2), same order;
+- `map_lane_baseline` float64 (V, 3): `baseline_path.discrete_path` of each object (x, y [m],
+  heading [rad], the `StateSE2` values unchanged), concatenated in the same order;
+- `map_lane_speed_limit_mps` float64 (M,): `speed_limit_mps` [m/s], NaN where nuPlan returns
+  None (its own test for a missing or NaN value); never negative or infinite;
+- `map_query_xy` float64 (2,): the query point, the frame-3 ego rear axle (global);
+- `map_query_radius` float64 (): the query half side [m] (export.py `--map-radius`).
+Size: 24 V + ~30 M bytes a scene (not measured on a real map: no nuPlan map was at hand).
+
+Every error is an `InputError` naming the file, token, stage ("vlm" / "camera" / "map") and
+field.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +62,13 @@ JPEG_EOI = b"\xff\xd9"
 BF16_NAN = np.uint16(0x7FC0)
 VLM_ARRAYS = ("vlm_hidden_bf16", "vlm_pad_rows", "vlm_command_one_hot", "vlm_status_feature")
 CAM_ARRAYS = ("camera_jpeg", "camera_jpeg_size", "camera_intrinsics", "camera_sensor2lidar")
+MAP_ARRAYS = ("map_lane_ids", "map_lane_layer", "map_lane_num_points", "map_lane_baseline",
+              "map_lane_speed_limit_mps", "map_query_xy", "map_query_radius")  # fmt: skip
+MAP_LAYERS = {"LANE": 0, "LANE_CONNECTOR": 11}  # nuPlan SemanticMapLayer values
+DEFAULT_MAP_VERSION = "nuplan-maps-v1.0"  # what navsim v1.1's Scene._build_map_api opens
+# >= 150 m x sqrt(2): the pack's default reach box (|x|, |y| <= 150 m in the ego frame) lies
+# inside the global query square at any ego heading.
+DEFAULT_MAP_RADIUS = 213.0
 
 
 class InputError(Exception):
@@ -214,6 +238,77 @@ def split_jpegs(camera_jpeg: np.ndarray, camera_jpeg_size: np.ndarray) -> list[b
                          f"{len(camera_jpeg)} bytes of camera_jpeg")  # fmt: skip
     buf = np.asarray(camera_jpeg, np.uint8).tobytes()
     return [buf[a:b] for a, b in zip([0, *ends[:-1]], ends)]
+
+
+def map_arrays(
+    token: str,
+    lanes: Iterable[tuple],
+    query_xy,
+    radius: float,
+    file: str = "-",
+) -> dict[str, np.ndarray]:
+    """The "map" group of one scene (module docstring).
+
+    lanes: (id, layer, baseline, speed_limit_mps) per map object: id str, layer a
+    `MAP_LAYERS` value, baseline (n >= 2, 3) x, y, heading (global; any real sequence, stored
+    as float64 exactly), speed_limit_mps a float or None. query_xy (2,) and radius: the
+    query. Nothing is simplified: every vertex is kept. Raises InputError (stage "map") naming
+    `file` and the object's field, e.g. `LANE[20003].baseline_path.discrete_path`, for a
+    baseline that is not (n >= 2, 3) finite numbers, a negative or infinite speed limit, an
+    unknown layer, an empty id or an (id, layer) given twice.
+    """
+    names = {v: k for k, v in MAP_LAYERS.items()}
+    rows = []
+    for oid, layer, baseline, limit in lanes:
+        where = f"{names.get(layer, layer)}[{oid}]"
+        if not isinstance(oid, str) or not oid:
+            raise InputError(token, "map", file, f"id {oid!r}, wanted a non-empty str", where)
+        if layer not in names:
+            raise InputError(token, "map", file, f"layer {layer!r}, wanted one of "
+                             f"{MAP_LAYERS}", where)  # fmt: skip
+        field = f"{where}.baseline_path.discrete_path"
+        try:
+            xyh = np.array(baseline, np.float64)
+        except (TypeError, ValueError) as e:
+            raise InputError(token, "map", file, f"not numbers ({e})", field) from e
+        if xyh.ndim != 2 or xyh.shape[0] < 2 or xyh.shape[1] != 3:
+            raise InputError(token, "map", file, f"shape {xyh.shape}, wanted (n >= 2, 3) "
+                             "(x, y, heading)", field)  # fmt: skip
+        if not np.isfinite(xyh).all():
+            bad = tuple(int(i) for i in np.argwhere(~np.isfinite(xyh))[0])
+            raise InputError(token, "map", file, f"non-finite value at {bad}", field)
+        if limit is None:
+            speed = np.nan  # nuPlan: no (or a NaN) speed limit in the map
+        else:
+            try:
+                speed = float(limit)
+            except (TypeError, ValueError) as e:
+                raise InputError(token, "map", file, f"{limit!r} is not a number",
+                                 f"{where}.speed_limit_mps") from e  # fmt: skip
+            if not np.isfinite(speed) or speed < 0:
+                raise InputError(token, "map", file, f"{speed} m/s, wanted a finite value "
+                                 ">= 0 or None", f"{where}.speed_limit_mps")  # fmt: skip
+        rows.append((oid, int(layer), xyh, speed))
+    rows.sort(key=lambda r: (r[0], r[1]))
+    for a, b in zip(rows, rows[1:]):
+        if a[:2] == b[:2]:
+            raise InputError(token, "map", file, "the map returned this object twice",
+                             f"{names[a[1]]}[{a[0]}]")  # fmt: skip
+    q = np.array(query_xy, np.float64).reshape(-1)
+    if q.shape != (2,) or not np.isfinite(q).all():
+        raise InputError(token, "map", file, f"query point {q.tolist()}", "map_query_xy")
+    if not np.isfinite(radius) or radius <= 0:
+        raise InputError(token, "map", file, f"query radius {radius}", "map_query_radius")
+    baseline = np.concatenate([r[2] for r in rows]) if rows else np.zeros((0, 3), np.float64)
+    return {
+        "map_lane_ids": np.array([r[0] for r in rows], dtype=str),
+        "map_lane_layer": np.array([r[1] for r in rows], np.int32),
+        "map_lane_num_points": np.array([len(r[2]) for r in rows], np.int32),
+        "map_lane_baseline": baseline,
+        "map_lane_speed_limit_mps": np.array([r[3] for r in rows], np.float64),
+        "map_query_xy": q,
+        "map_query_radius": np.array(float(radius), np.float64),
+    }
 
 
 def staging_inputs(

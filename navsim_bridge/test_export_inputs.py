@@ -320,7 +320,7 @@ def main() -> int:
         print(f"   {what}: stage {f['stage']}, {f['error'][len(str(work)) :][:110]}")
     man = json.loads((out / "manifest.json").read_text())
     assert man["groups"] == ["vlm", "cam"] and man["vlm_hidden_shape"] == [L, D], man
-    assert man["exporter_version"] == 2 and sorted(man["failed_tokens"]) == sorted(bad)
+    assert man["exporter_version"] == 3 and sorted(man["failed_tokens"]) == sorted(bad)
     assert man["camera_order"] == list(ORDER) == list(SI.CAMERAS) and len(man["shards"]) == 3
     print(f"2. {len(bad)} bad inputs -> failures.jsonl entries with token, stage and file, "
           f"in the manifest's failed_tokens; manifest groups {man['groups']}, VLM (L, D) "

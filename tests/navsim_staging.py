@@ -12,7 +12,11 @@ exporter wrote, when one is around.
 `groups` adds the shard groups of `navsim_bridge/staging_inputs.py` with stand-in values:
 `vlm` random bf16 states (L, D) whose first `vlm_pad_rows` rows repeat row 0 (as a left pad
 does), with the cache's command / status check values taken from the log; `cam` four small
-real JPEG files (Pillow, seeded per token and view) with plausible intrinsics.
+real JPEG files (Pillow, seeded per token and view) with plausible intrinsics; `map` lanes
+built by the exporter's own numpy builder (`navsim_bridge/staging_inputs.py::map_arrays`):
+by default one per LANE / LANE_CONNECTOR object of the scene's drivable map, its baseline a
+known polyline (the object's first ring, open; not a centreline), speed limits cycling
+13.9 / None / 11.1 m/s, queried at the cache's ego (x, y) with the exporter's default radius.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import hashlib
 import io
 import json
 import pickle
+import sys
 from pathlib import Path
 
 import ml_dtypes
@@ -148,6 +153,54 @@ def cam_arrays(token: str, size=JPEG_SIZE) -> dict[str, np.ndarray]:
             "camera_intrinsics": np.repeat(k[None], 4, 0), "camera_sensor2lidar": s2l}  # fmt: skip
 
 
+def staging_inputs_module():
+    """navsim_bridge/staging_inputs.py (numpy only): the exporter's own group builders."""
+    bridge = str(Path(__file__).resolve().parents[1] / "navsim_bridge")
+    if bridge not in sys.path:
+        sys.path.insert(0, bridge)
+    import staging_inputs
+
+    return staging_inputs
+
+
+MAP_SPEEDS = (13.9, None, 11.1)  # m/s, cycled over a scene's stand-in lanes
+
+
+def map_lanes_of_cache(rec: dict) -> list[tuple]:
+    """Stand-in lanes of one scene: (id, layer, baseline (n, 3) global, speed limit) per LANE /
+    LANE_CONNECTOR object of its drivable map; the baseline is the object's first ring as an
+    open polyline, heading along it."""
+    si = staging_inputs_module()
+    counts = rec["drivable_area_map_ring_num_vertices"]
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    first = {}
+    for r, o in enumerate(rec["drivable_area_map_ring_object"]):
+        first.setdefault(int(o), r)
+    lanes = []
+    for o, (tok, layer) in enumerate(zip(rec["drivable_area_map_tokens"],
+                                         rec["drivable_area_map_map_types"])):  # fmt: skip
+        if int(layer) not in si.MAP_LAYERS.values():
+            continue
+        r = first[o]
+        xy = rec["drivable_area_map_ring_vertices"][starts[r] : starts[r + 1]].astype(np.float64)
+        d = np.diff(xy, axis=0)
+        h = np.arctan2(d[:, 1], d[:, 0])
+        base = np.concatenate([xy, np.concatenate([h, h[-1:]])[:, None]], 1)
+        lanes.append((str(tok), int(layer), base, MAP_SPEEDS[len(lanes) % 3]))
+    return lanes
+
+
+def map_group(token: str, rec: dict, lanes: list[tuple] | None = None,
+              radius: float | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+    """The `map` group arrays of one scene (staging_inputs.map_arrays): `lanes` (id, layer,
+    baseline (n, 3) global, speed limit or None), by default `map_lanes_of_cache`; queried
+    at the cache's ego (x, y) with `radius` (default the exporter's)."""
+    si = staging_inputs_module()
+    lanes = map_lanes_of_cache(rec) if lanes is None else lanes
+    radius = si.DEFAULT_MAP_RADIUS if radius is None else radius
+    return si.map_arrays(token, lanes, rec["ego_state"][:2], radius, "<stand-in map>")
+
+
 def fixture_scenes(root: Path, tokens: list[str] | None = None) -> dict[str, list[dict]]:
     """token -> the 14 frames of its log (frame 3's token), every fixture log."""
     out = {}
@@ -165,7 +218,7 @@ def write_staging(root: Path, out: Path, tokens: list[str] | None = None, shard_
     """Write export.py-style staging shards of the fixture into `out`; returns the tokens.
 
     edit(token, arrays) -> arrays: a hook to corrupt a scene for the bad-input tests (it sees
-    the group arrays too). groups: shard groups to add ("vlm", "cam"), listed in the
+    the group arrays too). groups: groups to add ("vlm", "cam", "map"), listed in the
     manifest's "groups"."""
     out.mkdir(parents=True, exist_ok=True)
     scenes = fixture_scenes(root, tokens)
@@ -180,6 +233,8 @@ def write_staging(root: Path, out: Path, tokens: list[str] | None = None, shard_
                 rec.update(vlm_arrays(t, rec))
             if "cam" in groups:
                 rec.update(cam_arrays(t))
+            if "map" in groups:
+                rec.update(map_group(t, rec))
             if edit is not None:
                 rec = edit(t, rec)
             arrays.update({f"{i:05d}/{name}": v for name, v in rec.items()})

@@ -49,8 +49,33 @@ simplified or truncated: padding sizes are the maxima over the packed scenes (wr
 p99.9 to the manifest, `padding`), and a scene over a budget given with --max-* is a failure
 naming file, token and field. Synthetic-world semantics without a NAVSIM counterpart hold
 their "none" values (closed_exit -1, hazard False, twin_* -1, ...); there is no VLM state
-(L = 0, unless the staging has the vlm group), no caption and no lane centreline (it needs
-the maps).
+(L = 0, unless the staging has the vlm group) and no caption.
+
+Lane centrelines and the speed limit (staging group "map", `export.py --maps`; `map_lanes`).
+Without it, `lane_points` is (0, 2), `lane_num_points` (0,) and `speed_limit` 0, and the
+output is byte for byte what it was before the group existed. With it (the staging
+manifest's "groups" lists "map", and every scene carries `MAP_REQUIRED` and
+`map_lane_speed_limit_mps`: the nuPlan map's LANE / LANE_CONNECTOR baselines around the
+frame-3 ego, global, float64):
+- `lane_points` / `lane_num_points`: every baseline whose polyline (its segments, not only
+  its vertices) has a point in the reach box, kept whole, in the staging's order (sorted by
+  id, layer), transformed to the ego frame in float64, resampled along its arc length at
+  uniform steps of at most 2 m (k = ceil(length / 2 m) + 1 points, both end points the
+  baseline's own), then cast to float32; the other baselines are dropped (counted in the
+  manifest's `navsim.splits[name].maps.lanes_dropped`);
+- `speed_limit` [m/s]: `SPEED_LIMIT_RULE`: the lowest `speed_limit_mps` among the lanes whose
+  id is in the cache's `route_lane_ids` (route-corrected; matched by id, as navsim marks
+  on-route map objects), whose limit is known (not NaN) and whose baseline polyline has a
+  point with 0 <= x <= reach, |y| <= reach (ahead of the rear axle, in the box); 0 when there
+  is none (the synthetic world's "none"; a mapped limit of 0 m/s reads the same);
+- a scene whose map query square (`map_query_xy` +- `map_query_radius`, global axes) does not
+  hold the whole reach box fails (field map_query_radius): lanes inside the box could be
+  missing. A malformed group fails the scene naming file, token and field.
+The manifest then records `navsim.maps` (spacing, the speed-limit rule) and, per split,
+`navsim.splits[name].maps` (lanes staged / dropped, per-scene counts, speed limits found);
+both are absent for a set packed without maps. `--add` refuses to mix the two (field
+`navsim.maps`). The pack version stays 3: no field changes, and a v3 set without
+`navsim.maps` is exactly a set packed without maps.
 
 Shard groups. The staging manifest's "groups" (a subset of ["vlm", "cam"]) says which extra
 arrays every scene carries (`GROUP_REQUIRED`: `vlm_hidden_bf16` uint16 (L, D) bf16 bit
@@ -91,7 +116,11 @@ from cfjax.data.schema import (
 from cfjax.data.shards import write_shard
 from cfjax.metrics.scene import AGENT_TYPES, NUM_OBSERVATION_STEPS, MapLayer, ObjectType
 
-PACK_VERSION = 3  # 2: several splits per set (navsim.splits); 3: ego_history
+# 2: several splits per set (navsim.splits); 3: ego_history. The "map" group (lane_points,
+# speed_limit filled, navsim.maps) needs no bump: same fields and dtypes; a v3 set without
+# navsim.maps is exactly a set packed without maps (no reader needs to tell them apart: the
+# loader does not read lane_points and passes speed_limit through).
+PACK_VERSION = 3
 SCENE_TYPE_NAVSIM = 5  # world scene types are 0 .. 4
 GROUPS = ("navsim",)
 DEFAULT_REACH = 150.0  # m
@@ -193,18 +222,51 @@ GROUP_REQUIRED: dict[str, dict[str, tuple[str, tuple]]] = {
 }
 STATUS_ATOL = 1e-4  # vlm_status_feature's v / a against the log's (float32 both)
 
+# The optional "map" staging group (navsim_bridge/staging_inputs.py::map_arrays, export.py
+# --maps): the nuPlan map's LANE / LANE_CONNECTOR objects around the frame-3 ego, global
+# frame, float64. It is no shard group: it fills the core record's lane_points /
+# lane_num_points / speed_limit. map_lane_speed_limit_mps (NaN: none) is checked by hand.
+MAP_GROUP = "map"
+MAP_REQUIRED: dict[str, tuple[str, tuple]] = {
+    "map_lane_ids": ("U", ("M",)),
+    "map_lane_layer": ("i", ("M",)),
+    "map_lane_num_points": ("i", ("M",)),
+    "map_lane_baseline": ("f", ("V", 3)),
+    "map_query_xy": ("f", (2,)),
+    "map_query_radius": ("f", ()),
+}
+LANE_LAYERS = (int(MapLayer.LANE), int(MapLayer.LANE_CONNECTOR))
+LANE_SPACING = 2.0  # m: lane_points are resampled at most this far apart (the schema's 2 m)
+SPEED_LIMIT_RULE = (
+    "lowest known speed_limit_mps of the on-route lanes (id in route_lane_ids) whose baseline "
+    "polyline has a point with 0 <= x <= reach, |y| <= reach in the frame-3 ego frame; 0 if none"
+)
 
-def staging_groups(manifest: dict | None, path: str) -> tuple[str, ...]:
-    """The shard groups a staging folder's manifest lists ("groups"), in cfjax's order
-    (vlm, cam); () without a manifest or the entry. An unknown name raises PackError."""
+
+def _listed_groups(manifest: dict | None, path: str) -> list[str]:
     listed = (manifest or {}).get("groups", [])
     if not isinstance(listed, list) or not all(isinstance(g, str) for g in listed):
         raise PackError(path, "-", "groups", f"{listed!r}, wanted a list of group names")
-    unknown = sorted(set(listed) - set(GROUP_REQUIRED))
+    known = [*GROUP_REQUIRED, MAP_GROUP]
+    unknown = sorted(set(listed) - set(known))
     if unknown:
         raise PackError(path, "-", "groups", f"{unknown} are unknown (this cfjax packs "
-                        f"{list(GROUP_REQUIRED)})")  # fmt: skip
+                        f"{known})")  # fmt: skip
+    return listed
+
+
+def staging_groups(manifest: dict | None, path: str) -> tuple[str, ...]:
+    """The shard groups a staging folder's manifest lists ("groups"), in cfjax's order
+    (vlm, cam); () without a manifest or the entry. An unknown name raises PackError; "map"
+    is known but no shard group (`staging_maps`)."""
+    listed = _listed_groups(manifest, path)
     return tuple(g for g in GROUP_REQUIRED if g in listed)
+
+
+def staging_maps(manifest: dict | None, path: str) -> bool:
+    """Whether the staging manifest lists the "map" group (export.py --maps): then every
+    scene must carry `MAP_REQUIRED` and the records get lane centrelines and speed limits."""
+    return MAP_GROUP in _listed_groups(manifest, path)
 
 
 def _check_group_arrays(rec: dict, group: str, path: str, token: str) -> dict[str, int]:
@@ -406,6 +468,118 @@ def _box_outside(box: np.ndarray, reach: float) -> np.ndarray:
     return (np.abs(box[..., 0]) - r > reach) | (np.abs(box[..., 1]) - r > reach)
 
 
+# --------------------------------------------------------------------------- map lanes
+
+
+def _segments_meet_box(p0: np.ndarray, p1: np.ndarray, lo, hi) -> np.ndarray:
+    """(S,) True where the segment p0 -> p1 ((S, 2) each) has a point in the closed box
+    lo <= (x, y) <= hi (Liang-Barsky clipping of the segment's parameter t in [0, 1])."""
+    t_lo = np.zeros(len(p0))
+    t_hi = np.ones(len(p0))
+    ok = np.ones(len(p0), bool)
+    d = p1 - p0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(2):
+            flat = d[:, k] == 0  # parallel to this axis: inside its slab or never
+            ok &= ~flat | ((p0[:, k] >= lo[k]) & (p0[:, k] <= hi[k]))
+            a = (lo[k] - p0[:, k]) / d[:, k]
+            b = (hi[k] - p0[:, k]) / d[:, k]
+            t_lo = np.where(flat, t_lo, np.maximum(t_lo, np.minimum(a, b)))
+            t_hi = np.where(flat, t_hi, np.minimum(t_hi, np.maximum(a, b)))
+    return ok & (t_lo <= t_hi)
+
+
+def _polylines_meet_box(points: np.ndarray, counts: np.ndarray, lo, hi) -> np.ndarray:
+    """(M,) True where polyline m (points (V, 2) concatenated, counts (M,) >= 2 each) has a
+    point in the closed box lo <= (x, y) <= hi: one of its segments does."""
+    opens = np.ones(len(points), bool)  # vertex i opens segment i -> i + 1 of its polyline
+    opens[np.cumsum(counts) - 1] = False  # a polyline's last vertex opens none
+    owner = np.repeat(np.arange(len(counts)), counts - 1)
+    hit = _segments_meet_box(points[:-1][opens[:-1]], points[1:][opens[:-1]], lo, hi)
+    out = np.zeros(len(counts), bool)
+    np.logical_or.at(out, owner, hit)
+    return out
+
+
+def resample_polyline(points: np.ndarray, spacing: float = LANE_SPACING) -> np.ndarray:
+    """(n, 2) points (n >= 2) -> (k, 2) points along its arc length, uniformly spaced
+    L / (k - 1) <= spacing apart, k = max(ceil(L / spacing), 1) + 1 (L its length [m]); the
+    first and last points are the polyline's own end points, every point lies on it."""
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
+    k = max(math.ceil(s[-1] / spacing), 1) + 1
+    q = np.linspace(0.0, s[-1], k)
+    out = np.stack([np.interp(q, s, points[:, 0]), np.interp(q, s, points[:, 1])], -1)
+    out[0], out[-1] = points[0], points[-1]  # exactly, whatever interp rounds
+    return out
+
+
+def map_lanes(rec: dict, path: str, token: str, origin: np.ndarray,
+              reach: float) -> tuple[np.ndarray, np.ndarray, float, dict]:  # fmt: skip
+    """(lane_points (NLP, 2) float64, lane_num_points (NL,) int32, speed_limit [m/s], counts)
+    of a staging scene's "map" group, in the frame of `origin` (x, y, heading: the frame-3
+    rear axle, global).
+
+    Lanes: every LANE / LANE_CONNECTOR baseline whose polyline has a point in the reach box
+    |x|, |y| <= reach (an exact reduction: a lane that never enters the box is dropped
+    whole, a kept one is kept whole), in the staging's order (sorted by id, layer), each
+    resampled along its arc length (`resample_polyline`: at most LANE_SPACING = 2 m apart,
+    both end points kept). Transformed in float64; the caller casts to float32.
+    Speed limit: `SPEED_LIMIT_RULE`. Raises PackError (field of the map group) on a malformed
+    group, and when the map query square (map_query_xy +- map_query_radius, global axes)
+    does not hold the whole reach box, since lanes in the box could then be missing.
+    """
+    _check_arrays(rec, MAP_REQUIRED, path, token, "map stage: the staging manifest lists "
+                  "group 'map'")  # fmt: skip
+    ids = [str(i) for i in rec["map_lane_ids"]]
+    m = len(ids)
+    if "map_lane_speed_limit_mps" not in rec:
+        raise PackError(path, token, "map_lane_speed_limit_mps", "absent (map stage: the "
+                        "staging manifest lists group 'map')")  # fmt: skip
+    limit = np.asarray(rec["map_lane_speed_limit_mps"])
+    if limit.shape != (m,) or (m and limit.dtype.kind != "f"):
+        raise PackError(path, token, "map_lane_speed_limit_mps", f"dtype {limit.dtype} shape "
+                        f"{limit.shape}, wanted float ({m},) like map_lane_ids")  # fmt: skip
+    limit = limit.astype(np.float64)
+    if np.isinf(limit).any() or (limit < 0).any():
+        raise PackError(path, token, "map_lane_speed_limit_mps", "infinite or negative values "
+                        "(NaN is the only 'no limit')")  # fmt: skip
+    counts = rec["map_lane_num_points"].astype(np.int64)
+    base = rec["map_lane_baseline"].astype(np.float64)
+    if m and (counts.min() < 2 or counts.sum() != len(base)):
+        raise PackError(path, token, "map_lane_num_points", f"each lane needs >= 2 points and "
+                        f"they must sum to the {len(base)} rows of map_lane_baseline")  # fmt: skip
+    layers = rec["map_lane_layer"].astype(np.int64)
+    bad = sorted({int(v) for v in layers} - set(LANE_LAYERS))
+    if bad:
+        raise PackError(path, token, "map_lane_layer", f"layers {bad}, wanted LANE "
+                        f"{LANE_LAYERS[0]} / LANE_CONNECTOR {LANE_LAYERS[1]}")  # fmt: skip
+    if len(set(zip(ids, layers.tolist()))) != m:
+        raise PackError(path, token, "map_lane_ids", "an (id, layer) repeats")
+    q = rec["map_query_xy"].astype(np.float64)
+    radius = float(rec["map_query_radius"])
+    # The ego-frame reach box's corners lie within reach (|cos h| + |sin h|) of the origin
+    # in each global axis; the query square must hold them all.
+    need = np.abs(origin[:2] - q).max() + reach * (abs(np.cos(origin[2])) + abs(np.sin(origin[2])))
+    if not radius >= need:
+        raise PackError(path, token, "map_query_radius", f"{radius} m around {q.tolist()} does "
+                        f"not hold the +-{reach} m reach box (needs >= {need:.3f} m at this "
+                        "heading): re-export with a larger --map-radius or pack with a smaller "
+                        "--reach")  # fmt: skip
+    if m == 0:
+        return np.zeros((0, 2)), np.zeros(0, np.int32), 0.0, {"lanes": 0, "lanes_dropped": 0}
+    local = _to_local_xy(base[:, :2], origin)
+    keep = _polylines_meet_box(local, counts, (-reach, -reach), (reach, reach))
+    ahead = _polylines_meet_box(local, counts, (0.0, -reach), (reach, reach))
+    route = {str(t) for t in rec["route_lane_ids"]}
+    known = ahead & np.array([i in route for i in ids]) & ~np.isnan(limit)
+    speed = float(limit[known].min()) if known.any() else 0.0
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    lanes = [resample_polyline(local[starts[i] : starts[i + 1]]) for i in np.flatnonzero(keep)]
+    points = np.concatenate(lanes) if lanes else np.zeros((0, 2))
+    num = np.array([len(p) for p in lanes], np.int32)
+    return points, num, speed, {"lanes": m, "lanes_dropped": int((~keep).sum())}
+
+
 # --------------------------------------------------------------------------- BEV
 
 
@@ -465,12 +639,15 @@ def _edges(mask: np.ndarray, cfg, rings: list[np.ndarray]) -> None:
 
 
 def build_record(rec: dict, path: str, token: str, scene_id: int, reach: float = DEFAULT_REACH,
-                 bev_cfg=None, vlm_dim: int = DEFAULT_VLM_DIM,
-                 render: bool = True) -> tuple[dict, dict]:  # fmt: skip
+                 bev_cfg=None, vlm_dim: int = DEFAULT_VLM_DIM, render: bool = True,
+                 maps: bool = False) -> tuple[dict, dict]:  # fmt: skip
     """(schema record with the navsim group, reduction counts) of one checked staging scene.
 
     All geometry goes to the frame-3 rear-axle frame in float64 before the float32 cast.
-    render False leaves the BEV all zero (the statistics pass does not need it).
+    render False leaves the BEV all zero (the statistics pass does not need it). maps True:
+    the scene's "map" group fills lane_points / lane_num_points / speed_limit (`map_lanes`)
+    and the counts get lanes, lanes_dropped, lane_points and speed_limit; maps False: no
+    lanes and speed_limit 0, the "none" values.
     """
     from cfjax.navsim.metric_cache import reference_poses_local
     from cfjax.world.bev import NUM_CHANNELS, BevConfig
@@ -574,6 +751,10 @@ def build_record(rec: dict, path: str, token: str, scene_id: int, reach: float =
     lights = [(str(int(i)), bool(r)) for i, r in rec["traffic_lights"]]
     on_route_lights = [r for i, r in lights if i in route]
     light = 2 if any(on_route_lights) else (1 if on_route_lights else 0)
+    lane_points, lane_num_points, speed_limit = np.zeros((0, 2)), np.zeros(0, np.int32), 0.0
+    if maps:
+        lanes = map_lanes(rec, path, token, origin, reach)
+        lane_points, lane_num_points, speed_limit, lane_counts = lanes
 
     kept_box = agent_box[keep_a]
     kept_hbox = h_box[keep_a]
@@ -605,8 +786,8 @@ def build_record(rec: dict, path: str, token: str, scene_id: int, reach: float =
         "polygon_num_vertices": np.array([len(r) for r in ring_list], np.int32),
         "polygon_layer": layers.astype(np.int8),
         "polygon_on_route": on_route.astype(bool),
-        "lane_points": np.zeros((0, 2), f32),  # lane baselines need the map API
-        "lane_num_points": np.zeros((0,), np.int32),
+        "lane_points": lane_points.astype(f32),  # empty without the "map" group
+        "lane_num_points": lane_num_points,
         "centerline": centerline.astype(f32),
         "agent_box": kept_box.astype(f32),
         "agent_velocity": agent_vel[keep_a].astype(f32),
@@ -625,7 +806,7 @@ def build_record(rec: dict, path: str, token: str, scene_id: int, reach: float =
         "construction": np.bool_(False),
         "lead_braking": np.bool_(False),
         "lane_change": np.int8(0),
-        "speed_limit": np.float32(0),  # needs the map API
+        "speed_limit": np.float32(speed_limit),  # 0: none known (or no "map" group)
         "decision_distance": np.float32(-1),
         "twin_id": np.int32(-1),
         "twin_fact": np.int8(-1),
@@ -646,6 +827,8 @@ def build_record(rec: dict, path: str, token: str, scene_id: int, reach: float =
         "rings_dropped": len(rings) - len(kept_rings),
         "agents": a, "agents_dropped": int(far.sum()),
     }  # fmt: skip
+    if maps:
+        reduced.update(lane_counts, lane_points=int(len(lane_points)), speed_limit=speed_limit)
     return record, reduced
 
 
@@ -714,6 +897,20 @@ def statistics(sizes: list[dict[str, int]]) -> dict[str, dict[str, float]]:
     return out
 
 
+def _map_statistics(reduced: list[dict]) -> dict:
+    """The per-split record of the "map" group: lanes staged / dropped (outside the reach
+    box), kept lanes and lane points per scene, and the speed limits found."""
+    known = [r["speed_limit"] for r in reduced if r["speed_limit"] > 0]
+    return {
+        "lanes": int(sum(r["lanes"] for r in reduced)),
+        "lanes_dropped": int(sum(r["lanes_dropped"] for r in reduced)),
+        "lanes_per_scene": _summary([r["lanes"] - r["lanes_dropped"] for r in reduced]),
+        "lane_points_per_scene": _summary([r["lane_points"] for r in reduced]),
+        "speed_limit": {"scenes_known": len(known), "scenes_none": len(reduced) - len(known),
+                        "min_mps": min(known, default=0.0), "max_mps": max(known, default=0.0)},
+    }  # fmt: skip
+
+
 def token_list_sha256(tokens: list[str]) -> str:
     """SHA-256 of the sorted tokens joined by newlines (export.py's manifest value)."""
     return hashlib.sha256("\n".join(sorted(tokens)).encode()).hexdigest()
@@ -730,10 +927,11 @@ def _read_tokens_file(path: str) -> list[str]:
 
 
 def _existing_set(out: str, split: str, reach: float, vlm_dim: int, world: dict, channels: list,
-                  groups: tuple[str, ...] = ()) -> tuple[dict, dict[str, str]]:  # fmt: skip
+                  groups: tuple[str, ...] = (),
+                  maps: bool = False) -> tuple[dict, dict[str, str]]:  # fmt: skip
     """(manifest, token -> its split) of the packed set `out` that --add extends; refuses a
-    set packed with another reach / VLM width / raster / shard groups, or one that has
-    `split` already."""
+    set packed with another reach / VLM width / raster / shard groups / use of the maps, or
+    one that has `split` already."""
     manifest = read_packed_manifest(out)
     path = os.path.join(out, "manifest.json")
     nav = manifest["navsim"]
@@ -754,6 +952,13 @@ def _existing_set(out: str, split: str, reach: float, vlm_dim: int, world: dict,
                         f"the staging of split {split!r} {list(groups)} (its manifest.json "
                         "'groups'): every split of a set carries the same groups; re-export "
                         "the split with them (or without)")  # fmt: skip
+    if ("maps" in nav) != maps:
+        have = "with" if "maps" in nav else "without"
+        why = (f"the set was packed {have} map lanes, the staging of split {split!r} has "
+               f"{'a' if maps else 'no'} 'map' group: in a set every split has lane "
+               "centrelines and speed limits, or none has; re-export the split with (or "
+               "without) --maps")  # fmt: skip
+        raise PackError(path, "-", "navsim.maps", why)
     owner: dict[str, str] = {}
     for name in manifest["splits"]:
         listed = os.path.join(out, "tokens", f"{name}.txt")
@@ -803,6 +1008,7 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
         with open(src_path) as fh:
             source_manifest = json.load(fh)
     groups = staging_groups(source_manifest, src_path)
+    maps = staging_maps(source_manifest, src_path)
     has_set = os.path.exists(os.path.join(out, "manifest.json"))
     if vlm_dim is None and add and not stats_only and has_set:
         vlm_dim = int(read_packed_manifest(out)["world"]["vlm_dim"])
@@ -817,7 +1023,8 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
         raise FileNotFoundError(f"{out}: no packed set to add split {split!r} to; pack its "
                                 "first split without --add")  # fmt: skip
     if add and not stats_only:
-        old, owner = _existing_set(out, split, reach, vlm_dim, world, list(CHANNELS), groups)
+        old, owner = _existing_set(out, split, reach, vlm_dim, world, list(CHANNELS), groups,
+                                   maps)  # fmt: skip
     failures: list[dict] = []
     # Pass 1: the tokens of every shard (an npz member read alone), for the scene ids.
     shard_tokens: dict[str, list[str]] = {}
@@ -892,7 +1099,7 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
             try:
                 rec = check_scene(raw[token], f, token)
                 rec, red = build_record(rec, f, token, scene_id[token], reach, bev_cfg, vlm_dim,
-                                        render=not stats_only)  # fmt: skip
+                                        render=not stats_only, maps=maps)  # fmt: skip
                 size = record_sizes(rec)
                 for key, cap in budgets.items():
                     if size[key] > cap:
@@ -931,16 +1138,21 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
                               "pad_rows": _summary(pad_rows)}  # fmt: skip
     if "cam" in groups:
         group_stats["cam"] = {"jpeg_bytes": _summary(camera_bytes)}
+    map_stats = _map_statistics(reduced) if maps else None
     # Tokens of unreadable staging files are unknown; the export manifest still counts them.
     listed = {x.get("shard"): x.get("tokens", 0) for x in (source_manifest or {}).get("shards", [])}
     lost = sum(int(listed.get(os.path.basename(f), 0)) for f in unreadable)
     n = len(all_tokens) + lost
     failed = sorted({x["token"] for x in failures} - {"*"})
     if stats_only:
-        log(json.dumps({**stats, **group_stats}, indent=1))
+        log(json.dumps({**stats, **group_stats, **({"maps": map_stats} if maps else {})},
+                       indent=1))  # fmt: skip
         log(f"statistics of {split}: N = {n}, {len(sizes)} scenes readable, {len(failed)} "
             f"failed ({time.time() - start:.1f} s)")  # fmt: skip
-        return {"statistics": stats, "shard_groups": group_stats, "failures": failures}
+        out_stats = {"statistics": stats, "shard_groups": group_stats, "failures": failures}
+        if maps:
+            out_stats["maps"] = map_stats
+        return out_stats
     own_pad = {k: max(stats[k]["max"], 2 if k == "centerline" else 1) for k in SIZE_FIELDS}
     entry = {
         "source": source_manifest, "staging": os.path.abspath(staging),
@@ -956,6 +1168,8 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
         "unreadable_staging_files": [os.path.basename(f) for f in unreadable],
         "scene_id_offset": offset, "shard_groups": group_stats,
     }  # fmt: skip
+    if maps:  # absent: packed without maps, as every set before the "map" group
+        entry["maps"] = map_stats
     splits_nav = dict(old["navsim"]["splits"]) if old else {}
     splits_nav[split] = entry
     # One padding for every split: the loader pads each batch to the manifest's sizes.
@@ -968,6 +1182,9 @@ def pack(staging: str | os.PathLike, out: str | os.PathLike, split: str = "navte
               "padding": pad, "vlm_length": int(vlm_length), "splits": splits_nav}  # fmt: skip
     if "vlm" in groups:
         navsim["vlm"] = {"length": int(vlm_length), "dim": int(vlm_dim), "dtype": "bfloat16"}
+    if maps:  # absent: no lane centrelines, speed_limit 0 (a set packed without maps)
+        navsim["maps"] = {"lane_spacing_m": LANE_SPACING, "speed_limit": SPEED_LIMIT_RULE,
+                          "source": "staging group 'map' (export.py --maps)"}  # fmt: skip
     splits = dict(old["splits"]) if old else {}
     splits[split] = {"scenes": len(packed_tokens), "shards": len(files_out), "files": files_out}
     manifest = {
