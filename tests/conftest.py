@@ -64,6 +64,54 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _SESSION_CACHE
 
 
+# XLA flags of every test process. The suite is compile-bound (the tiny train step's XLA
+# compile is ~55 s at XLA's defaults on a 2-core host), and what the tests check does not
+# depend on how fast the generated code runs: these flags make XLA's CPU backend emit its
+# fused loops with the older elemental emitters and skip LLVM's optimisation passes, which cut
+# that compile to ~13 s. They change code generation, not what is computed; the parity tests
+# hold their tolerances under them and under the defaults. CFJAX_TEST_XLA_FLAGS overrides
+# them ("" runs the suite at XLA's defaults). They are appended to XLA_FLAGS here, at import,
+# so that xdist workers and every process a test starts inherit them; a jaxlib that no longer
+# knows a flag would abort every process, so they are tried once in a subprocess first and
+# dropped with a warning if that fails.
+FAST_COMPILE_FLAGS = (
+    "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0 "
+    "--xla_llvm_disable_expensive_passes=true"
+)
+
+
+def _apply_test_xla_flags() -> str:
+    import subprocess
+    import sys
+    import warnings
+
+    if os.environ.get("_CFJAX_TEST_XLA_FLAGS_DONE"):  # a worker: the controller did it
+        return os.environ.get("XLA_FLAGS", "")
+    os.environ["_CFJAX_TEST_XLA_FLAGS_DONE"] = "1"
+    wanted = os.environ.get("CFJAX_TEST_XLA_FLAGS", FAST_COMPILE_FLAGS).split()
+    have = os.environ.get("XLA_FLAGS", "").split()
+    new = [f for f in wanted if f not in have]
+    if not new:
+        return " ".join(have)
+    merged = " ".join(have + new)
+    probe = "import jax.numpy as jnp; jnp.ones(2).sum().block_until_ready()"
+    env = dict(os.environ, XLA_FLAGS=merged, JAX_PLATFORMS="cpu")
+    try:
+        ok = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True,
+                            timeout=300).returncode == 0  # fmt: skip
+    except subprocess.TimeoutExpired:
+        ok = True  # a busy machine, not a bad flag (that aborts at once)
+    if not ok:
+        warnings.warn(f"this jaxlib rejects the test XLA flags {new}; running at its defaults",
+                      stacklevel=1)  # fmt: skip
+        return " ".join(have)
+    os.environ["XLA_FLAGS"] = merged
+    return merged
+
+
+TEST_XLA_FLAGS = _apply_test_xla_flags()
+
+
 def pytest_unconfigure(config):
     if _SESSION_CACHE is not None:
         shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
