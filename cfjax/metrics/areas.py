@@ -15,8 +15,8 @@ them, which covers holes and MultiPolygon parts alike.
 `ego_areas` tests every ring; `ego_areas_batch` (the one `pdm_score` uses) gives the same
 flags through culling tiers that test only the rings that can hold a point of a window of
 steps, with exact fallbacks behind `lax.cond`. Rings of more than 32 edges (NAVSIM's) are
-cut into chunks of 32 edges, and the first tier tests only the chunks that can meet a
-window point's crossing ray (`_pick_chunks`).
+cut into chunks of `PDMConfig.chunk_edges` edges, and the tiers test only the chunks that
+can meet a window point's crossing ray or hold one of its points (`_pick_chunks`).
 """
 
 from __future__ import annotations
@@ -205,10 +205,13 @@ def _window_areas(
     """
     # Why no masking of unused slots here: a `where` on the edge terms makes XLA fuse it into
     # the (point, edge) loop, which then runs 10x slower; the tables end in an empty ring.
-    e = {key: rows[:, i] for i, key in enumerate(_EDGE_KEYS)}  # (M, V) each
+    if budget.chunks is not None:  # (9, k, chunk_edges): each key contiguous over its edges
+        e = {key: rows[i] for i, key in enumerate(_EDGE_KEYS)}  # (k, chunk_edges) each
+    else:
+        e = {key: rows[:, i] for i, key in enumerate(_EDGE_KEYS)}  # (M, V) each
     overflow = n_near > budget.polygons
     if n_kept is not None:
-        overflow = overflow | (n_kept > rows.shape[0])
+        overflow = overflow | (n_kept > rows.shape[1])  # rows (9, k, chunk_edges)
     n_vert = rows.shape[-1]
     if budget.chunks is not None:  # rows are edge chunks, `slot` their objects' slots
         ring_slot = slot
@@ -242,36 +245,57 @@ def _window_areas(
 
 _EDGE_KEYS = ("ax", "ay", "dx", "dy", "x_lo", "x_hi", "y_lo", "y_hi", "up")
 _EDGE_MARGIN = 1e-2  # m, see `_window_areas`
-_CHUNK_EDGES = 32  # edges per chunk of the chunk cull (`_pick_chunks`)
+# Rings of more edges are cut into chunks (`_pick_chunks`); shorter ones are tested whole:
+# on the synthetic world's rings (<= 20 edges) the chunk cull's top_k and gathers cost more
+# than the point tests they save (measured: 8 x 64 world scenes, 4-edge chunks, 1.4x slower).
+_CHUNKED_ABOVE = 32
 
 
-def _chunk_tables(tables: dict[str, Array]) -> dict[str, Array]:
-    """The edge table cut into chunks of `_CHUNK_EDGES` edges: "chunks" (B, (P + 1) C, 9,
-    32), chunk c of ring r at row r C + c (the ring's padding edges, y_lo = inf, fill the
-    last chunk), and "chunk_box" (B, P + 1, 3, C): per chunk the lowest y_lo, the highest
-    y_hi and the highest x_hi of its real edges (inf, -inf, -inf if it has none)."""
+def _chunk_tables(tables: dict[str, Array], chunk_edges: int) -> dict[str, Array]:
+    """The edge table cut into chunks of `chunk_edges` edges: "chunks" (B, (P + 1) C, 9,
+    chunk_edges), chunk c of ring r at row r C + c (the ring's padding edges, y_lo = inf,
+    fill the last chunk), and "chunk_box" (B, P + 1, 7, C), per chunk:
+    - rows 0-2, what a crossing ray can meet: the lowest y_lo, highest y_hi and highest x_hi
+      of its real edges that are not horizontal (inf, -inf, -inf if none). A horizontal
+      edge (y_lo = y_hi) crosses no ray: the half-open test y_lo <= p_y < y_hi never holds;
+    - rows 3-6, what a point can lie on: the bounding box (x_lo, x_hi, y_lo, y_hi) of its
+      real edges (a point on an edge lies in the edge's box).
+    """
     edges = tables["edges"]  # (B, P + 1, 9, V)
     bsz, n_rings, n_keys, n_vert = edges.shape
-    n_chunks = -(-n_vert // _CHUNK_EDGES)
-    pad = n_chunks * _CHUNK_EDGES - n_vert
+    n_chunks = -(-n_vert // chunk_edges)
+    pad = n_chunks * chunk_edges - n_vert
     fill = jnp.zeros((n_keys,), edges.dtype).at[_EDGE_KEYS.index("y_lo")].set(jnp.inf)
     fill = jnp.broadcast_to(fill[None, None, :, None], (bsz, n_rings, n_keys, pad))
     edges = jnp.concatenate([edges, fill], axis=-1)
-    chunks = edges.reshape(bsz, n_rings, n_keys, n_chunks, _CHUNK_EDGES)
-    chunks = jnp.moveaxis(chunks, 3, 2)  # (B, P + 1, C, 9, 32)
-    y_lo = chunks[..., _EDGE_KEYS.index("y_lo"), :]
-    real = y_lo < jnp.inf
+    chunks = edges.reshape(bsz, n_rings, n_keys, n_chunks, chunk_edges)
+    chunks = jnp.moveaxis(chunks, 3, 2)  # (B, P + 1, C, 9, chunk_edges)
+    key = {k: chunks[..., i, :] for i, k in enumerate(_EDGE_KEYS)}
+    real = key["y_lo"] < jnp.inf
+    slanted = real & (key["y_lo"] != key["y_hi"])
+
+    def low(x, where):
+        return jnp.min(jnp.where(where, x, jnp.inf), -1)
+
+    def high(x, where):
+        return jnp.max(jnp.where(where, x, -jnp.inf), -1)
+
     box = jnp.stack(
         [
-            jnp.min(y_lo, axis=-1),
-            jnp.max(jnp.where(real, chunks[..., _EDGE_KEYS.index("y_hi"), :], -jnp.inf), -1),
-            jnp.max(jnp.where(real, chunks[..., _EDGE_KEYS.index("x_hi"), :], -jnp.inf), -1),
+            low(key["y_lo"], slanted),
+            high(key["y_hi"], slanted),
+            high(key["x_hi"], slanted),
+            low(key["x_lo"], real),
+            high(key["x_hi"], real),
+            low(key["y_lo"], real),
+            high(key["y_hi"], real),
         ],
         axis=-2,
-    )  # (B, P + 1, 3, C)
+    )  # (B, P + 1, 7, C)
+    chunks = jnp.moveaxis(chunks, 3, 1)  # (B, 9, P + 1, C, chunk_edges)
     return {
         **tables,
-        "chunks": chunks.reshape(bsz, n_rings * n_chunks, n_keys, _CHUNK_EDGES),
+        "chunks": chunks.reshape(bsz, n_keys, n_rings * n_chunks, chunk_edges),
         "chunk_box": box,
     }
 
@@ -279,27 +303,33 @@ def _chunk_tables(tables: dict[str, Array]) -> dict[str, Array]:
 def _pick_chunks(tables, b, near, lo, hi, budget: _Budget):
     """`_pick_polygons` for the chunk cull: of the first `budget.polygons` near rings of each
     window, the first `budget.chunks` edge chunks that can meet a crossing ray of a window
-    point or hold one: a chunk's y range meets the window's and its highest x reaches the
-    window's lowest x less `_EDGE_MARGIN` (the +x ray's side, see `_window_areas`). Every
+    point or hold one (`_chunk_tables`): the y range of its non-horizontal edges meets the
+    window's and their highest x reaches the window's lowest x less `_EDGE_MARGIN` (the +x
+    ray's side, see `_window_areas`), or the box of its edges meets the window's box. Every
     other chunk's edges contribute no crossing and no boundary hit to any point of the
     window, exactly: the parity over a ring is the XOR over its chunks.
-    Returns the chunk rows (W, k, 9, 32), layer and on_route of the ring slots (W, m), the
-    slot of each chunk's object (W, k), and the count (W,) of near rings and of kept chunks.
+    Returns the chunk rows (W, 9, k, chunk_edges), layer and on_route of the ring slots
+    (W, m), the slot of each chunk's object (W, k), and the count (W,) of near rings and of
+    kept chunks.
     """
     m, k = budget.polygons, budget.chunks
     pick, n_near = _first_true(near, m)  # (W, m), unused: the empty ring P
     n_rings = tables["layer"].shape[-1]
-    box = tables["chunk_box"][b[:, None], pick]  # (W, m, 3, C)
+    box = tables["chunk_box"][b[:, None], pick]  # (W, m, 7, C)
     n_chunks = box.shape[-1]
     lo_, hi_ = lo[:, None, None, :], hi[:, None, None, :]
-    keep = (box[..., 0, :] <= hi_[..., 1]) & (box[..., 1, :] >= lo_[..., 1])
-    keep = keep & (box[..., 2, :] >= lo_[..., 0] - _EDGE_MARGIN)  # (W, m, C)
+    ray = (box[..., 0, :] <= hi_[..., 1]) & (box[..., 1, :] >= lo_[..., 1])
+    ray = ray & (box[..., 2, :] >= lo_[..., 0] - _EDGE_MARGIN)
+    touch = (box[..., 3, :] <= hi_[..., 0]) & (box[..., 4, :] >= lo_[..., 0])
+    touch = touch & (box[..., 5, :] <= hi_[..., 1]) & (box[..., 6, :] >= lo_[..., 1])
+    keep = ray | touch  # (W, m, C)
     k = min(k, m * n_chunks)
     chunk, n_kept = _first_true(keep.reshape(keep.shape[0], m * n_chunks), k)  # unused: m C
     ring = chunk // n_chunks  # (W, k), m where unused
     ring_ext = jnp.concatenate([pick, jnp.full_like(pick[:, :1], n_rings - 1)], axis=-1)
     row = jnp.take_along_axis(ring_ext, ring, axis=-1) * n_chunks + chunk % n_chunks
-    rows = lax.optimization_barrier(tables["chunks"][b[:, None], row])  # (W, k, 9, 32)
+    keys = jnp.arange(len(_EDGE_KEYS))[None, :, None]
+    rows = lax.optimization_barrier(tables["chunks"][b[:, None, None], keys, row[:, None, :]])
     layer, on_route = tables["layer"][b[:, None], pick], tables["on_route"][b[:, None], pick]
     if "object" in tables:
         obj = tables["object"][b[:, None], pick]  # (W, m)
@@ -406,7 +436,8 @@ def ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config:
 
     Tier 1 tests every window with the small budget (with rings of more than 32 edges:
     only the `chunks_per_window` edge chunks of its rings that can matter, `_pick_chunks`;
-    more chunks overflow too); the windows that overflow it are
+    more chunks overflow too; tier 2 then allows `second_chance_chunks`); the windows that
+    overflow it are
     redone with the second-chance budget, compacted, `second_chance_fraction` of the
     windows per pass of a loop (one pass in the common case). Only if some window overflows
     that too does a lax.cond test every ring: the result never depends on the settings, only
@@ -442,10 +473,10 @@ def ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config:
     chunked = (
         config.chunks_per_window is not None
         and config.edges_per_window is None
-        and n_vert > _CHUNK_EDGES
+        and n_vert > _CHUNKED_ABOVE
     )
     if chunked:
-        tables = _chunk_tables(tables)
+        tables = _chunk_tables(tables, config.chunk_edges)
 
     def run(budget, index=None):
         b, near, points, lo, hi = flat if index is None else (x[index] for x in flat)
@@ -459,7 +490,10 @@ def ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config:
     def clamp(polygons, edges, chunks=None):
         return _Budget(min(polygons, n_poly, 32), edges, chunks)
 
-    second = clamp(config.second_chance_polygons, config.second_chance_edges)
+    second_chunks = config.second_chance_chunks if chunked else None
+    if config.second_chance_edges is not None:
+        second_chunks = None
+    second = clamp(config.second_chance_polygons, config.second_chance_edges, second_chunks)
     first = clamp(config.polygons_per_window, config.edges_per_window,
                   config.chunks_per_window if chunked else None)  # fmt: skip
     areas, overflow = run(first)

@@ -212,7 +212,9 @@ def _collisions(
     agent boxes are those of step t: the same test, computed once.
     """
     multiple_lanes, non_drivable, _, in_intersection = areas
-    overlap = _ttc_overlap(scene, states, config, agent_corners)
+    # The barrier keeps the contacts one materialised array: fused into both consumers, the
+    # separating-axis tests were computed twice (NC's f = 0 slice and TTC's first hits).
+    overlap = lax.optimization_barrier(_ttc_overlap(scene, states, config, agent_corners))
     f0 = config.ttc_future_steps.index(0) if 0 in config.ttc_future_steps else None
     nc_overlap = None if f0 is None or states.shape[0] > NUM_OBSERVATION_STEPS else overlap[:, f0]
     lateral = multiple_lanes | non_drivable

@@ -43,12 +43,15 @@ class PDMConfig:
     polygons_per_window: int | None = 8
     edges_per_window: int | None = None
     cull_windows: int = 4
-    # Rings of more than 32 edges (NAVSIM's): the first tier tests only the chunks of 32 edges
-    # of its rings that can meet a window point's crossing ray, at most this many per window
-    # (`areas._pick_chunks`; None: every edge of the rings). Unused with edges_per_window.
-    chunks_per_window: int | None = 24
+    # Rings of more than `chunk_edges` edges: the tiers test only the chunks of chunk_edges
+    # edges of their rings that can meet a window point's crossing ray or hold one, at most
+    # this many per window (`areas._pick_chunks`; None: every edge of the rings). Unused with
+    # edges_per_window; the second tier uses second_chance_chunks (unless second_chance_edges).
+    chunk_edges: int = 8
+    chunks_per_window: int | None = 40
     second_chance_polygons: int = 16
     second_chance_edges: int | None = None
+    second_chance_chunks: int = 128
     second_chance_fraction: float = 0.05
     # NC / TTC test only the agents that can meet a proposal of the scene, this many per scene
     # per pass (one pass where that many suffice; None: every agent at once); see

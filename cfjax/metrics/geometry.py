@@ -245,23 +245,36 @@ def project_onto_polyline(
     Per segment k: t = clip((p - a).(b - a) / |b - a|^2, 0, 1), distance |a + t (b - a) - p|;
     the first segment with the smallest distance wins; result = s_k + t |b - a|. Segments
     past the last real point (mask prefix) are ignored.
+
+    Rounding, kept bit for bit from the earlier (..., N, C, 2) form of this function: every
+    product is rounded before it is summed (no fused multiply-add), t multiplies by the
+    rounded reciprocal 1 / |b - a|^2, and the result is the fma s_k + t |b - a|. Why the
+    products are multiplied by `one` (1.0, computed from the mask so that XLA cannot fold
+    it): XLA's CPU backend lets LLVM contract a product feeding an add into an fma; a product
+    feeding another product is rounded, and (x y) 1 + z then rounds as x y + z without fma
+    (an optimization_barrier does not help: XLA's CPU pipeline removes it before fusion).
+    Why component-wise at all: the sums over a minor axis of 2 ran ~10x slower.
     """
     a = polyline[..., :-1, :]
     b = polyline[..., 1:, :]
     seg_ok = mask[..., 1:]
-    seg = b - a
-    seg_len2 = jnp.sum(seg * seg, axis=-1)
+    one = 1.0 + (jnp.sum(mask, -1, dtype=jnp.int32) >> 30).astype(polyline.dtype)  # C < 2^30
+    one = one[..., None]  # (..., 1)
+    sx, sy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]  # (..., C-1)
+    seg_len2 = (sx * sx) * one + (sy * sy) * one
     seg_len = jnp.sqrt(seg_len2)
     start = jnp.concatenate(
         [jnp.zeros_like(seg_len[..., :1]), jnp.cumsum(jnp.where(seg_ok, seg_len, 0.0), -1)], -1
     )[..., :-1]
-    rel = points[..., :, None, :] - a[..., None, :, :]  # (..., N, C-1, 2)
-    safe_len2 = jnp.where(seg_len2 > 0, seg_len2, 1.0)
-    t = jnp.sum(rel * seg[..., None, :, :], axis=-1) / safe_len2[..., None, :]
+    inv_len2 = (1.0 / jnp.where(seg_len2 > 0, seg_len2, 1.0))[..., None, :]
+    one = one[..., None]  # (..., 1, 1)
+    ax, ay = a[..., None, :, 0], a[..., None, :, 1]  # (..., 1, C-1)
+    sx, sy = sx[..., None, :], sy[..., None, :]
+    px, py = points[..., :, None, 0], points[..., :, None, 1]  # (..., N, 1)
+    t = (((px - ax) * sx) * one + ((py - ay) * sy) * one) * inv_len2
     t = jnp.where(seg_len2[..., None, :] > 0, jnp.clip(t, 0.0, 1.0), 0.0)
-    closest = a[..., None, :, :] + t[..., None] * seg[..., None, :, :]
-    dist2 = jnp.sum((closest - points[..., :, None, :]) ** 2, axis=-1)
-    dist2 = jnp.where(seg_ok[..., None, :], dist2, jnp.inf)
+    dx, dy = (ax + (t * sx) * one) - px, (ay + (t * sy) * one) - py
+    dist2 = jnp.where(seg_ok[..., None, :], (dx * dx) * one + (dy * dy) * one, jnp.inf)
     k = jnp.argmin(dist2, axis=-1)  # (..., N)
     s_k = jnp.take_along_axis(start[..., None, :], k[..., None], axis=-1)[..., 0]
     t_k = jnp.take_along_axis(t, k[..., None], axis=-1)[..., 0]
