@@ -65,19 +65,20 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
 
 
 # XLA flags of every test process. The suite is compile-bound (the tiny train step's XLA
-# compile is ~55 s at XLA's defaults on a 2-core host), and what the tests check does not
-# depend on how fast the generated code runs: these flags make XLA's CPU backend emit its
-# fused loops with the older elemental emitters and skip LLVM's optimisation passes, which cut
-# that compile to ~13 s. They change code generation, not what is computed; the parity tests
-# hold their tolerances under them and under the defaults. CFJAX_TEST_XLA_FLAGS overrides
-# them ("" runs the suite at XLA's defaults). They are appended to XLA_FLAGS here, at import,
-# so that xdist workers and every process a test starts inherit them; a jaxlib that no longer
-# knows a flag would abort every process, so they are tried once in a subprocess first and
-# dropped with a warning if that fails.
-FAST_COMPILE_FLAGS = (
-    "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0 "
-    "--xla_llvm_disable_expensive_passes=true"
-)
+# compile took ~55 s at XLA's defaults on a 2-core host), and XLA's CPU backend compiles its
+# fused loops about 1.6x faster with the older elemental emitters than with the MLIR fusion
+# emitters (37 s against 55-67 s for that step). They keep the float semantics: the PDM
+# score's bitwise tests (culls against testing everything, edge tests against numpy's
+# rounding) pass under them. LLVM at -O0 (`--xla_backend_optimization_level=0`), which cut
+# the compile to 13 s together with them, does not: it flips edge tests against numpy's
+# rounding and moves EP by one ulp between two culling settings; only the processes that the
+# training, notebook and benchmark tests start, which compare runs with runs of the same
+# flags, add it. CFJAX_TEST_XLA_FLAGS overrides these flags ("" runs the suite at XLA's
+# defaults). They are appended to XLA_FLAGS here, at import, so that xdist workers and every
+# process a test starts inherit them; a jaxlib that no longer knows a flag would abort every
+# process, so they are tried once in a subprocess first and dropped with a warning if that
+# fails.
+FAST_COMPILE_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 
 
 def _apply_test_xla_flags() -> str:

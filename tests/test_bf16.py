@@ -27,6 +27,10 @@ from cfjax.training import sharding as shd
 from cfjax.training import state as st
 
 BATCH, VLM_LEN, VLM_DIM, BEV_CHANNELS, BEV_SIZE = 2, 5, 16, 3, 16
+# The train steps compile with LLVM at -O0 (a third of their compile time): bfloat16 and
+# float32 are compared under the same options, at tolerances far above the last-bit changes
+# -O0 makes (see conftest.FAST_COMPILE_FLAGS).
+CHEAP_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 def tiny_config(dtype: str = "float32", use_flow: bool = True) -> cf.ChainFlowConfig:
@@ -202,7 +206,8 @@ def _train_step(graphdef, params, frozen, stage: int, batch: dict):
 
     The optimiser is SGD with momentum: after one step its trace equals the gradient, so the
     gradient comes back exactly (and its dtype is the optimiser state's dtype). The state is
-    built directly (no jitted initialiser to compile) and placed in the FSDP shardings.
+    built directly (no jitted initialiser to compile) and placed in the FSDP shardings; the
+    step is compiled with `CHEAP_COMPILE`.
     """
     loss = obj.stage_one_loss if stage == 1 else obj.stage_two_loss
     tx = optax.sgd(1e-3, momentum=0.9)
@@ -215,7 +220,8 @@ def _train_step(graphdef, params, frozen, stage: int, batch: dict):
     step = st.make_train_step(
         graphdef, tx, lambda m, b, k: loss(m, b, k, online_targets=False), mesh, shardings
     )
-    return step(state, shd.shard_batch(batch, mesh), jax.random.key(5))
+    args = (state, shd.shard_batch(batch, mesh), jax.random.key(5))
+    return step.lower(*args).compile(compiler_options=CHEAP_COMPILE)(*args)
 
 
 @pytest.mark.slow  # four train-step compilations of a tiny model (most of this file's time)

@@ -14,10 +14,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import sys
 
 import numpy as np
+import procs
 import pytest
-from conftest import FIXTURES
+from conftest import FIXTURES, REPO
 from navsim_staging import VLM_SHAPE, fixture_scenes, write_staging
 
 from cfjax.data import navsim as NP
@@ -48,6 +51,7 @@ RUN = ("--train.stage1-steps 2 --train.stage2-steps 2 --train.batch-size 4 --tra
        "--train.checkpoint-every 2 --eval.batch-size 4 --eval.num-scenes 8 "
        "--eval.num-pictures 0").split()  # fmt: skip
 
+O0 = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 pytestmark = pytest.mark.skipif(not (ROOT / "logs").is_dir(), reason=f"fixture {ROOT} absent")
 
 
@@ -131,13 +135,15 @@ def test_the_trainer_checks_a_packed_set(dataset, tmp_path):
 
 @pytest.fixture(scope="module")
 def trained(dataset):
-    """`experiments.train paper` on the packed set, both stages, online PDM targets."""
-    from cfjax.experiments.train import main  # what `python -m experiments.train` runs
-
+    """`python -m experiments.train paper` on the packed set, both stages, online PDM
+    targets, in its own process: there it compiles with LLVM at -O0 (`O0`), a third of the
+    compile time, which this process cannot use (see conftest.FAST_COMPILE_FLAGS); nothing
+    here compares its numbers with this process's."""
     base, out = dataset
     run_dir = base / "run"
-    rc = main(_args(out, run_dir, *CAMERAS))
-    assert rc == 0
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {O0}".strip())
+    cmd = [sys.executable, "-m", "experiments.train", *_args(out, run_dir, *CAMERAS)]
+    procs.run("experiments.train paper (packed set)", cmd, timeout=3600, env=env, cwd=str(REPO))
     return base, out, run_dir
 
 
