@@ -44,7 +44,6 @@ Prints one line per check; exits non-zero on the first failure.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import pickle
 import shutil
@@ -61,6 +60,7 @@ sys.path.insert(0, str(HERE))
 
 import staging_inputs as SI  # noqa: E402
 import test_make_submission as TMS  # noqa: E402  (its metric-cache rebuild)
+from test_export_inputs import digest, load_staging  # noqa: E402  (one staging reader)
 
 NT = 8
 LOCATION = "us-nv-las-vegas-strip"  # the fixture's logs say "las_vegas" (NavSimScenario's name)
@@ -286,22 +286,6 @@ def export(*argv, fake: Path | None = None) -> tuple[int, str, str, float]:
         ]
     r = subprocess.run(cmd, capture_output=True, text=True)
     return r.returncode, r.stdout, r.stderr, time.time() - t0
-
-
-def load_staging(out: Path) -> dict[str, dict[str, np.ndarray]]:
-    recs = {}
-    for shard in sorted(out.glob("shard_*.npz")):
-        with np.load(shard, allow_pickle=False) as z:
-            for i, t in enumerate(str(t) for t in z["tokens"]):
-                pre = f"{i:05d}/"
-                recs[t] = {k[len(pre) :]: z[k] for k in z.files if k.startswith(pre)}
-    return recs
-
-
-def digest(out: Path) -> dict:
-    return {
-        p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.glob("shard_*.npz"))
-    }
 
 
 def expected_map(scene: dict, radius: float) -> dict[str, np.ndarray]:

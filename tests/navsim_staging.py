@@ -251,3 +251,13 @@ def write_staging(root: Path, out: Path, tokens: list[str] | None = None, shard_
         manifest["groups"] = list(groups)
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return order
+
+
+def read_staging(folder) -> dict[str, dict]:
+    """token -> {array name: array} of every scene in a staging folder's shards."""
+    out = {}
+    for f in sorted(Path(folder).glob("shard_*.npz")):
+        with np.load(f) as z:
+            for i, t in enumerate(str(x) for x in z["tokens"]):
+                out[t] = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(f"{i:05d}/")}
+    return out

@@ -7,13 +7,12 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 import ml_dtypes
 import numpy as np
 import pytest
 from conftest import FIXTURES
-from navsim_staging import VLM_SHAPE, jpeg_bytes, write_staging
+from navsim_staging import VLM_SHAPE, jpeg_bytes, read_staging, write_staging
 
 from cfjax.data import navsim as NP
 from cfjax.data import shards as S
@@ -55,15 +54,6 @@ def grouped(tmp_path_factory):
     return base, tokens, manifest
 
 
-def _staging(base: Path) -> dict[str, dict]:
-    out = {}
-    for f in sorted((base / "st").glob("shard_*.npz")):
-        with np.load(f) as z:
-            for i, t in enumerate(str(x) for x in z["tokens"]):
-                out[t] = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(f"{i:05d}/")}
-    return out
-
-
 def test_pack_writes_the_groups_beside_the_core_shards(grouped):
     base, tokens, manifest = grouped
     split = base / "out" / "train"
@@ -77,7 +67,7 @@ def test_pack_writes_the_groups_beside_the_core_shards(grouped):
     assert nav["vlm_length"] == VLM_SHAPE[0] and manifest["world"]["vlm_dim"] == VLM_SHAPE[1]
     info = NP.split_info(manifest, "train")["shard_groups"]
     assert info["vlm"]["length"]["max"] == VLM_SHAPE[0] and info["cam"]["jpeg_bytes"]["min"] > 0
-    staged = _staging(base)
+    staged = read_staging(base / "st")
     for name in core:
         reader = S.ShardReader(str(split / name))
         for g in ("vlm", "cam"):
@@ -136,7 +126,7 @@ def test_the_loader_reads_only_the_groups_asked_for(grouped, tmp_path):
 def test_batches_with_cameras_and_vlm_states(grouped):
     base, tokens, manifest = grouped
     split = str(base / "out" / "train")
-    staged = _staging(base)
+    staged = read_staging(base / "st")
     inputs = SceneInputs(vlm=True, cameras=SIZE)
     batch = next(make_iterator(split, 10, shuffle=False, num_epochs=1, inputs=inputs))
     pad = dataset_padding(split)

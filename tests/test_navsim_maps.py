@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import FIXTURES
-from navsim_staging import map_group, staging_inputs_module, write_staging
+from navsim_staging import map_group, read_staging, staging_inputs_module, write_staging
 
 from cfjax.data import navsim as NP
 from cfjax.data.loader import SceneSource
@@ -101,15 +101,6 @@ def mapped(tmp_path_factory):
     return base, tokens, cases, manifest
 
 
-def _staging(base: Path) -> dict[str, dict]:
-    out = {}
-    for f in sorted((base / "st").glob("shard_*.npz")):
-        with np.load(f) as z:
-            for i, t in enumerate(str(x) for x in z["tokens"]):
-                out[t] = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(f"{i:05d}/")}
-    return out
-
-
 def _records(split: Path) -> dict[str, dict]:
     src = SceneSource(str(split))
     return {decode_token(src[i]["token"]): src[i] for i in range(len(src))}
@@ -166,7 +157,7 @@ def _check_lane_points(rec: dict, kept: list[np.ndarray], token: str) -> int:
 
 def test_lane_points_and_speed_limits_match_an_independent_computation(mapped):
     base, tokens, cases, manifest = mapped
-    staged = _staging(base)
+    staged = read_staging(base / "st")
     recs = _records(base / "out" / "train")
     assert sorted(recs) == tokens
     total = dropped = 0
