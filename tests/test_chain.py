@@ -297,7 +297,10 @@ def test_bicycle_kinematics_option(small_chain):
     out = apply(decoder, tokens, scene, ego_status)
     speed0 = initial_speed(jnp.asarray(ego_status), 3)[:, None]
     want, _ = rollout_bicycle_chain(speed0, out.controls, SMALL.dt, config.wheelbase)
-    np.testing.assert_allclose(out.poses, want, atol=1e-5)
+    # float32, two compiled programs: a last-bit difference in a heading's sin / cos / tan
+    # moves later positions by up to ~v dt ulp(theta) per step (1.4e-5 m at 1.7 m measured
+    # under the suite's XLA flags), so the bound is relative as well as absolute.
+    np.testing.assert_allclose(out.poses, want, rtol=1e-5, atol=1e-5)
     assert np.abs(out.controls[..., 1]).max() > config.max_steer
     with pytest.raises(ValueError, match="kinematics"):
         ChainConfig(kinematics="tricycle")
