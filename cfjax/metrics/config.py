@@ -43,10 +43,11 @@ class PDMConfig:
     polygons_per_window: int | None = 8
     edges_per_window: int | None = None
     cull_windows: int = 4
-    # Rings of more than `chunk_edges` edges: the tiers test only the chunks of chunk_edges
-    # edges of their rings that can meet a window point's crossing ray or hold one, at most
-    # this many per window (`areas._pick_chunks`; None: every edge of the rings). Unused with
-    # edges_per_window; the second tier uses second_chance_chunks (unless second_chance_edges).
+    # Rings of more than 32 edges (NAVSIM's) are cut into chunks of `chunk_edges` edges: the
+    # tiers test only the chunks that can meet a window point's crossing ray or hold one, at
+    # most chunks_per_window per window (`areas._pick_chunks`; None: every edge of the rings).
+    # Unused with edges_per_window; the second tier uses second_chance_chunks (unless
+    # second_chance_edges).
     chunk_edges: int = 8
     chunks_per_window: int | None = 40
     second_chance_polygons: int = 16
