@@ -66,6 +66,90 @@ def test_attention_dropout_is_keyed():
     )
 
 
+
+@pytest.fixture
+def per_head_always(monkeypatch):
+    """Every `attention` call without dropout takes the per-head path (CPU)."""
+    assert jax.default_backend() == "cpu"
+    monkeypatch.setattr(layers, "PER_HEAD_MIN_KEYS", 1)
+
+
+@pytest.mark.parametrize("batch", [(), (2,), (2, 3)])
+def test_per_head_attention_is_the_same_function(batch, per_head_always):
+    rng = np.random.default_rng(3)
+    q = rng.standard_normal(batch + (4, 3, 8)).astype(np.float32)
+    k = 3.0 * rng.standard_normal(batch + (7, 3, 8)).astype(np.float32)
+    v = rng.standard_normal(batch + (7, 3, 8)).astype(np.float32)
+    mask = rng.random(batch + (7,)) < 0.6
+    mask[..., 0] = True
+    jaxpr = str(jax.make_jaxpr(layers.attention)(q, k, v, mask))
+    assert "scan" in jaxpr  # the per-head path ran (the fused one has no loop)
+    for m in (None, mask):
+        got = jax.jit(layers.attention)(q, k, v, m)
+        assert got.shape == q.shape and got.dtype == jnp.float32
+        np.testing.assert_allclose(got, _reference(q, k, v, m), atol=2e-6, rtol=2e-6)
+    # a query whose keys are all masked gets the mean of the values, as the fused path
+    none = np.zeros(batch + (7,), bool)
+    np.testing.assert_allclose(
+        layers.attention(q, k, v, none), np.broadcast_to(v.mean(-3, keepdims=True), q.shape),
+        atol=1e-6,
+    )  # fmt: skip
+
+
+def test_per_head_attention_under_vmap_bf16_and_gradients(monkeypatch):
+    """Modes vmapped over shared keys (the Flow's cross-attention), bfloat16 values, and the
+    gradients of every input: the per-head path against the fused one."""
+    rng = np.random.default_rng(4)
+    q = rng.standard_normal((5, 4, 2, 8)).astype(np.float32)  # 5 modes
+    k, v = (rng.standard_normal((9, 2, 8)).astype(np.float32) for _ in range(2))
+    mask = np.arange(9) < 7
+
+    def run(q, k, v):
+        return jax.vmap(lambda qq: layers.attention(qq, k, v, mask))(q)
+
+    def loss(q, k, v):
+        return jnp.sum(jnp.sin(run(q, k, v)))
+
+    results = {}
+    for name, threshold in (("fused", 10**9), ("per_head", 1)):
+        monkeypatch.setattr(layers, "PER_HEAD_MIN_KEYS", threshold)
+        f = lambda *a: run(*a)  # noqa: E731  (a new function: jit caches by function)
+        g = lambda *a: jax.grad(loss, argnums=(0, 1, 2))(*a)  # noqa: E731
+        bf = [a.astype(jnp.bfloat16) for a in (q, k, v)]
+        results[name] = (jax.jit(f)(q, k, v), jax.jit(g)(q, k, v), jax.jit(f)(*bf))
+    (out_f, grad_f, bf_f), (out_p, grad_p, bf_p) = results["fused"], results["per_head"]
+    np.testing.assert_allclose(out_p, out_f, atol=2e-6)
+    for a, b in zip(grad_p, grad_f):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+    assert bf_p.dtype == jnp.bfloat16
+    np.testing.assert_allclose(
+        np.float32(bf_p), np.float32(bf_f), atol=3e-2
+    )  # bfloat16: 8 bits of mantissa, different rounding points
+
+
+def test_per_head_attention_gradient_matches_finite_differences(per_head_always):
+    from jax.test_util import check_grads
+
+    rng = np.random.default_rng(5)
+    with jax.enable_x64(True):
+        q, k, v = (rng.standard_normal(s) for s in ((2, 3, 2, 4), (2, 6, 2, 4), (2, 6, 2, 4)))
+        mask = np.arange(6) < 5
+
+        def f(q, k, v):
+            return layers.attention(q, k, v, np.broadcast_to(mask, (2, 6)))
+
+        check_grads(f, (q, k, v), order=2, modes=("rev",), atol=1e-6, rtol=1e-6)
+
+
+def test_per_head_attention_is_chosen_by_key_length():
+    rng = np.random.default_rng(6)
+    q = rng.standard_normal((2, 2, 4)).astype(np.float32)
+    for length, per_head in ((layers.PER_HEAD_MIN_KEYS - 1, False), (layers.PER_HEAD_MIN_KEYS, True)):
+        k = np.zeros((length, 2, 4), np.float32)
+        jaxpr = str(jax.make_jaxpr(layers.attention)(q, k, k))
+        assert ("scan" in jaxpr) == per_head, length
+
+
 def _count_dots(fn, *args) -> int:
     return str(jax.make_jaxpr(fn)(*args)).count("dot_general")
 

@@ -5,7 +5,8 @@ Conventions (the parameter layouts of the official PyTorch modules):
 - `MultiheadAttention` keeps torch's packed input projection: one (D, 3D) kernel whose
   columns are [W_q | W_k | W_v]; head h uses features h*D/H ... (h+1)*D/H - 1; the softmax
   scale is 1/sqrt(D/H).
-- Attention runs on `jax.nn.dot_product_attention` (XLA or cuDNN chooses the kernel); the
+- Attention runs on `jax.nn.dot_product_attention` (XLA or cuDNN chooses the kernel; on a CPU
+  a long context runs one head at a time, which keeps the logits in the cache); the
   projections around it keep torch's layouts.
 - GELU is exact (erf), as `torch.nn.GELU()`; `jax.nn.gelu` defaults to the tanh form.
 - Affine LayerNorms use eps 1e-5 (torch default) and the two-pass variance.
@@ -113,6 +114,9 @@ def attention(
     them: dropout (`dropout_key` given and `dropout_rate` > 0, training), which drops
     attention weights as torch's `MultiheadAttention` does; and float64 inputs (the x64
     parity and gradient tests), whose softmax `dot_product_attention` would run in float32.
+    On a CPU, without dropout, a context of at least `PER_HEAD_MIN_KEYS` keys runs one head
+    at a time (`_attention_per_head`): the same function, about twice as fast at 2800 keys,
+    because the logits stay in the cache.
     """
     batch = query.shape[:-3]
     if keys.shape[:-3] != batch or values.shape != keys.shape:
@@ -123,6 +127,8 @@ def attention(
     if mask is not None and mask.shape != keys.shape[:-2]:
         raise ValueError(f"attention: mask {mask.shape}, wanted {keys.shape[:-2]} (*B, S)")
     drop = dropout_key is not None and dropout_rate > 0.0
+    if not drop and keys.shape[-3] >= PER_HEAD_MIN_KEYS and jax.default_backend() == "cpu":
+        return _attention_per_head(query, keys, values, mask)
     if drop or jnp.dtype(query.dtype) == jnp.float64:
         scale = 1.0 / math.sqrt(query.shape[-1])
         logits = at_least_f32(jnp.einsum("...qhd,...khd->...hqk", query, keys) * scale)
@@ -138,6 +144,48 @@ def attention(
         mask = mask.reshape(flat + (1, 1, mask.shape[-1]))
     out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=None)
     return out.reshape(query.shape[:-1] + (values.shape[-1],))
+
+
+# Key length from which `attention` runs one head at a time on a CPU (`_attention_per_head`).
+# Below it the fused path is as fast (the Flow at 256 keys); at 512 keys one head at a time
+# is ~15 % faster, at 2800 about 2x (the paper-size Flow on the 2-core dev box).
+PER_HEAD_MIN_KEYS = 512
+
+
+def _attention_per_head(
+    query: Float[Array, "*B T H hd"],
+    keys: Float[Array, "*B S H hd"],
+    values: Float[Array, "*B S H hd"],
+    mask: Bool[Array, "*B S"] | None,
+) -> Float[Array, "*B T H hd"]:
+    """`attention` as a `lax.map` over the heads, the softmax formed explicitly:
+
+        out_h = (exp(l_h - max l_h) v_h) / sum exp(l_h - max l_h),  l_h = q_h k_h^T / sqrt(hd)
+
+    Why: on a CPU the logits of all heads of a long context do not fit in the cache (the
+    Flow's cross-attention at the paper size: 64 modes x 8 poses x 8 heads x 2800 keys in
+    float32 is 46 MB against a 36 MB L3), so every pass of the softmax streams them through
+    main memory. One head at a time holds 1/H of them. Under `vmap` (over modes or samples)
+    each head's step carries the whole batch, so its tile is (batch, T, S) for one head.
+    Normalising after the product with the values saves one more pass over the logits. The
+    logits and the sums are in at least float32; the unnormalised weights are cast to the
+    values' dtype for their product, as the fused path casts its weights.
+    """
+    scale = 1.0 / math.sqrt(query.shape[-1])
+
+    def one_head(qkv):
+        q, k, v = qkv  # (*B, T, hd), (*B, S, hd), (*B, S, hd)
+        logits = at_least_f32(jnp.einsum("...qd,...kd->...qk", q, k)) * scale
+        if mask is not None:
+            logits = jnp.where(mask[..., None, :], logits, jnp.finfo(logits.dtype).min)
+        # the shift cancels in the ratio, so it needs no gradient
+        peak = lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
+        weights = jnp.exp(logits - peak)
+        out = jnp.einsum("...qk,...kd->...qd", weights.astype(v.dtype), v)
+        return (out / jnp.sum(weights, axis=-1, keepdims=True)).astype(v.dtype)
+
+    heads_first = [jnp.moveaxis(a, -2, 0) for a in (query, keys, values)]
+    return jnp.moveaxis(lax.map(one_head, heads_first), 0, -2)
 
 
 # torch's default Linear init, U(+-1/sqrt(fan_in)) for the kernel. Uniform draws are also far
