@@ -21,6 +21,18 @@ import time
 
 TAIL_LINES = 40
 
+# LLVM at -O0 and without its expensive passes: a third to a half of a train step's compile
+# time, but float results can differ from the optimised code by an ulp, so it is only for
+# worker processes whose numbers are compared with runs under the same flags.
+O0_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+
+
+def o0_env(**extra: str) -> dict:
+    """This process's environment with `O0_XLA_FLAGS` appended to XLA_FLAGS (the suite's own
+    flags kept), plus `extra` variables."""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} {O0_XLA_FLAGS}".strip()
+    return dict(os.environ, XLA_FLAGS=flags, **extra)
+
 
 @dataclasses.dataclass
 class Worker:

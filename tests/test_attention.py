@@ -66,7 +66,6 @@ def test_attention_dropout_is_keyed():
     )
 
 
-
 @pytest.fixture
 def per_head_always(monkeypatch):
     """Every `attention` call without dropout takes the per-head path (CPU)."""
@@ -144,7 +143,10 @@ def test_per_head_attention_gradient_matches_finite_differences(per_head_always)
 def test_per_head_attention_is_chosen_by_key_length():
     rng = np.random.default_rng(6)
     q = rng.standard_normal((2, 2, 4)).astype(np.float32)
-    for length, per_head in ((layers.PER_HEAD_MIN_KEYS - 1, False), (layers.PER_HEAD_MIN_KEYS, True)):
+    for length, per_head in (
+        (layers.PER_HEAD_MIN_KEYS - 1, False),
+        (layers.PER_HEAD_MIN_KEYS, True),
+    ):
         k = np.zeros((length, 2, 4), np.float32)
         jaxpr = str(jax.make_jaxpr(layers.attention)(q, k, k))
         assert ("scan" in jaxpr) == per_head, length

@@ -485,17 +485,16 @@ def test_two_processes_agree_on_a_flipped_shard_and_resume_equals_uninterrupted(
     import socket
     import sys
 
-    from procs import Workers
+    from procs import O0_XLA_FLAGS, Workers
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     # XLA backend optimisation level 0, as the real-model workers: each run is compared with
     # another run of the same processes (same flags), and the checksums with themselves.
-    flags = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
     env = dict(
         os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(pathlib.Path(__file__).parent),
-        XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip(),
+        XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {O0_XLA_FLAGS}".strip(),
     )  # fmt: skip
     cmd = [sys.executable, __file__, str(port), str(tmp_path)]
     with Workers() as w:

@@ -10,18 +10,15 @@ of its time.
 from __future__ import annotations
 
 import json
-import os
 import sys
 
 from tests import procs
 from tests.conftest import REPO
 
-FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-
 
 def test_gpu_benchmark_runs_reduced_on_cpu(tmp_path):
     out = tmp_path / "gpu.json"
-    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {FLAGS}".strip())
+    env = procs.o0_env()
     log = procs.run(
         "gpu benchmark (--reduced)",
         [sys.executable, str(REPO / "benchmarks" / "gpu.py"), "--reduced", "--out", str(out)],

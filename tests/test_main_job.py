@@ -4,37 +4,33 @@ BEV + VLM stage IIs, both evaluation tables, the resume, the twin-split blindnes
 from __future__ import annotations
 
 import json
+import pathlib
+import sys
 
+import main_job_worker as worker
 import numpy as np
+import procs
 import pytest
 
 from cfjax.experiments import main as M
-from cfjax.experiments.configs import tiny_model
 from cfjax.training import evaluate as ev
 
 
 @pytest.fixture(scope="module")
 def job(tmp_path_factory):
+    """The main job, its resume and the evaluate CLI, in one worker process compiled at -O0
+    (see `main_job_worker`): the numbers compared below all come from there."""
     root = tmp_path_factory.mktemp("main")
-    tiny = tiny_model()
-    overrides = {
-        "data": {"path": str(root / "data"), "synthetic": True, "train_scenes": 16,
-                 "test_scenes": 8, "twin_pairs": 4, "bev_size": 16, "vlm_dim": 8},
-        "model": {"encoder": tiny.encoder, "chain": tiny.chain, "flow": tiny.flow,
-                  "scorer": tiny.scorer, "ddim_steps": 2, "flow__prediction": "sample"},
-        # Online PDM targets off: the PDM score inlined in three train steps would be most
-        # of this test's compile time; they are trained with in test_real_training.
-        "train": {"stage1_steps": 2, "stage2_steps": 2, "batch_size": 8, "log_every": 1,
-                  "checkpoint_every": 2, "online_pdm_targets": False},
-        "eval": {"num_scenes": 8, "batch_size": 4, "num_pictures": 1},
-    }  # fmt: skip
-    run_dir = root / "run"
-    results = M.main_job(str(run_dir), **overrides)
-    return run_dir, overrides, results
+    out = root / "worker.json"
+    cmd = [sys.executable, str(pathlib.Path(worker.__file__)), str(root), str(out)]
+    log = procs.run("main job worker", cmd, timeout=3600, env=procs.o0_env())
+    report = json.loads(out.read_text())
+    return root / "run", report, log
 
 
 def test_main_job_writes_both_tables_with_every_method(job):
-    run_dir, _, results = job
+    run_dir, report, _ = job
+    results = report["results"]
     assert set(results) == {"test", "twin"}
     for split, count in (("test", 8), ("twin", 8)):
         assert list(results[split]) == list(M.METHODS)
@@ -70,37 +66,35 @@ def test_models_blind_to_the_fact_are_right_on_at_most_half_of_the_twins(job):
     """Both twins of a pair have the same BEV, ego status and DDIM start noise: a planner
     that reads neither the caption nor the VLM states makes one decision for both, and the
     pair's two scenes want opposite ones."""
-    _, _, results = job
+    results = job[1]["results"]
     for method in M.METHODS[:3]:  # constant velocity, Chain only, Chain + Flow (BEV)
         assert results["twin"][method]["decision"] <= 0.5 + 1e-9, method
 
 
 def test_running_the_main_job_again_resumes_and_gives_the_same_tables(job):
-    run_dir, overrides, results = job
-    again = M.main_job(str(run_dir), **overrides)
-    assert again == results
+    _, report, log = job
+    assert report["again_equal"], "the resumed main job's tables differ from the first run's"
+    assert report["again"] == report["results"]
+    assert "WORKER resumed job done" in log
 
 
-def test_evaluate_cli_reproduces_the_main_jobs_rows(job, capsys):
-    from cfjax.experiments import evaluate as E
-
-    run_dir, _, results = job
-    argv = [str(run_dir / "bev_vlm"), "--split", "twin", "--batch-size", "4"]
-    assert E.main(argv) == 0
-    report = json.loads((run_dir / "bev_vlm" / "evaluate" / "twin.json").read_text())
-    (summary,) = report.values()
+def test_evaluate_cli_reproduces_the_main_jobs_rows(job):
+    run_dir, report, log = job
+    results = report["results"]
+    assert report["evaluate_rc"] == dict.fromkeys(worker.evaluate_argv(run_dir), 0)
+    report_twin = json.loads((run_dir / "bev_vlm" / "evaluate" / "twin.json").read_text())
+    (summary,) = report_twin.values()
     want = results["twin"][M.METHODS[3]]
     assert summary.keys() == want.keys()
     np.testing.assert_allclose([summary[k] for k in want], list(want.values()), rtol=1e-6)
-    assert "decision acc." in capsys.readouterr().out
-    assert E.main([str(run_dir / "bev"), "--batch-size", "4"]) == 0  # the BEV row, test split
+    assert "decision acc." in log
+    # the BEV row, test split
     (summary,) = json.loads((run_dir / "bev" / "evaluate" / "test.json").read_text()).values()
     want = results["test"][M.METHODS[2]]
     np.testing.assert_allclose([summary[k] for k in want], list(want.values()), rtol=1e-6)
     # --stage 1: the shared stage I alone, the Chain-only row
-    assert E.main([str(run_dir / "bev_vlm"), "--stage", "1", "--batch-size", "4"]) == 0
-    report = run_dir / "bev_vlm" / "evaluate" / "test_stage1.json"
-    (summary,) = json.loads(report.read_text()).values()
+    stage1 = run_dir / "bev_vlm" / "evaluate" / "test_stage1.json"
+    (summary,) = json.loads(stage1.read_text()).values()
     want = results["test"][M.METHODS[1]]
     np.testing.assert_allclose([summary[k] for k in want], list(want.values()), rtol=1e-6)
 

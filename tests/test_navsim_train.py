@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import sys
 
 import numpy as np
@@ -51,7 +50,6 @@ RUN = ("--train.stage1-steps 2 --train.stage2-steps 2 --train.batch-size 4 --tra
        "--train.checkpoint-every 2 --eval.batch-size 4 --eval.num-scenes 8 "
        "--eval.num-pictures 0").split()  # fmt: skip
 
-O0 = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 pytestmark = pytest.mark.skipif(not (ROOT / "logs").is_dir(), reason=f"fixture {ROOT} absent")
 
 
@@ -136,12 +134,12 @@ def test_the_trainer_checks_a_packed_set(dataset, tmp_path):
 @pytest.fixture(scope="module")
 def trained(dataset):
     """`python -m experiments.train paper` on the packed set, both stages, online PDM
-    targets, in its own process: there it compiles with LLVM at -O0 (`O0`), a third of the
-    compile time, which this process cannot use (see conftest.FAST_COMPILE_FLAGS); nothing
-    here compares its numbers with this process's."""
+    targets, in its own process: there it compiles with LLVM at -O0 (`procs.O0_XLA_FLAGS`),
+    a third of the compile time, which this process cannot use (see
+    conftest.FAST_COMPILE_FLAGS); nothing here compares its numbers with this process's."""
     base, out = dataset
     run_dir = base / "run"
-    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {O0}".strip())
+    env = procs.o0_env()
     cmd = [sys.executable, "-m", "experiments.train", *_args(out, run_dir, *CAMERAS)]
     procs.run("experiments.train paper (packed set)", cmd, timeout=3600, env=env, cwd=str(REPO))
     return base, out, run_dir

@@ -15,6 +15,8 @@ import pathlib
 
 import pytest
 
+from tests.procs import O0_XLA_FLAGS
+
 NOTEBOOKS = sorted((pathlib.Path(__file__).parents[1] / "notebooks").glob("[0-9]*.py"))
 TRAINING = ("03_residual_ddim", "04_train_and_plan")  # tens of seconds of compiling each
 
@@ -32,8 +34,7 @@ def test_notebook_executes(path, tmp_path, monkeypatch):
     monkeypatch.setenv("JAX_PLATFORMS", os.environ.get("JAX_PLATFORMS", "cpu"))
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.setenv("CFJAX_NOTEBOOK_STEPS", "3")
-    flags = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-    monkeypatch.setenv("XLA_FLAGS", f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip())
+    monkeypatch.setenv("XLA_FLAGS", f"{os.environ.get('XLA_FLAGS', '')} {O0_XLA_FLAGS}".strip())
     client = nbclient.NotebookClient(
         nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}
     )

@@ -39,7 +39,7 @@ def _worker(workers: procs.Workers, tmp_path: pathlib.Path, which: str) -> procs
         JAX_PLATFORMS="cpu",
         PYTHONPATH=str(HERE),
         XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=8 "
-        "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true".strip(),
+        f"{procs.O0_XLA_FLAGS}".strip(),
     )
     cmd = [sys.executable, str(HERE / "real_multidevice_worker.py"), str(tmp_path / "data")]
     return workers.start(f"{which}-device-mesh worker", cmd + [str(tmp_path / which), which], env)

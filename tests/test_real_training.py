@@ -51,7 +51,7 @@ STEPS = 6  # checkpoints at steps 2, 4 and the final 6
 STAGE2_STEPS = 2  # of the CLI run
 TIMEOUT = 1200  # s per process; the machine may be busy with other tests
 # On top of the suite's flags (conftest.FAST_COMPILE_FLAGS), kept when those are overridden.
-O0 = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+O0 = procs.O0_XLA_FLAGS
 
 
 def _env(root: pathlib.Path, **extra: str) -> dict:
