@@ -180,7 +180,9 @@ def main(args: Args) -> dict:
         for p in args.paths:
             r[p]["fraction_of_matmul_rate"] = r[p]["achieved_flops_per_s"] / rate
         r["floor_s_at_matmul_rate"] = r["floor_flops"] / rate
-    print(f"float32 2048^3 matmul at the end: {ref_end['gflops']:.1f} GFLOP/s, load {os.getloadavg()}")
+    print(
+        f"float32 2048^3 matmul at the end: {ref_end['gflops']:.1f} GFLOP/s, load {os.getloadavg()}"
+    )
     result = {
         "what": "ChainFlow.plan_from_tokens, paper preset heads, float32, random weights",
         "load_average_start": env_start["load_average"],
