@@ -22,17 +22,28 @@ so a change of load hits both. Their outputs are compared (candidates, selected 
 FLOP floor: the matmul / attention multiply-adds of the heads (`model.plan_flops` without
 the encoder); the achieved rate is floor / time, and its share is against the mean of two
 2048^3 float32 matmul references, at the start and at the end of the run, with the load
-average. The official PyTorch heads are not on this machine: the column "official" quotes
-the times that issue 16 measured for them on a host of this kind (idle, batch 1), for scale
-only; the ratio to them is not a same-run measurement.
+average.
+
+The official PyTorch heads run in the same run when a torch Python and a checkout of the
+release are given (`--official-python`, `--official-repo`): `benchmarks/official_heads.py`
+times them at batch 1 in a subprocess after cfjax's rows (one warm-up, median of
+`repeats`), and the table gives official / shipped from those. Without them the column
+quotes the times issue 16 measured for the official heads on a host of this kind (idle,
+batch 1), for scale only: that ratio is not a same-run measurement.
+
+    python benchmarks/heads.py --official-python /tmp/torch_env/bin/python \
+        --official-repo /tmp/ChainFlow-VLA    # torch + diffusers==0.36.0 in that env
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import pathlib
+import subprocess
 import sys
+import tempfile
 import time
 from unittest import mock
 
@@ -64,6 +75,8 @@ class Args:
     batches: tuple[int, ...] = (1,)
     repeats: int = 3  # timed calls per path after one warm-up (>= 3)
     paths: tuple[str, ...] = ("shipped", "fused")
+    official_python: pathlib.Path | None = None  # a Python with torch + diffusers==0.36.0
+    official_repo: pathlib.Path | None = None  # a checkout of the official release
     out: pathlib.Path = RESULTS
 
 
@@ -98,6 +111,24 @@ def inputs(cfg: cf.ChainFlowConfig, batch: int, length: int, seed: int = 0) -> d
     }
 
 
+def run_official(args: Args, settings: list[tuple[int, int]]) -> dict:
+    """`official_heads.py` at batch 1 in a subprocess; its JSON (rows keyed by (N, L))."""
+    script = pathlib.Path(__file__).resolve().parent / "official_heads.py"
+    with tempfile.TemporaryDirectory() as tmp:
+        out = pathlib.Path(tmp) / "official.json"
+        cmd = [
+            str(args.official_python), str(script), "--repo", str(args.official_repo),
+            "--settings", *[f"{n}x{length}" for n, length in settings], "--batch", "1",
+            "--repeats", str(args.repeats), "--out", str(out),
+        ]  # fmt: skip
+        print("official heads:", " ".join(cmd), flush=True)
+        proc = subprocess.run(cmd, text=True, capture_output=True)
+        print(proc.stdout, end="", flush=True)
+        if proc.returncode != 0:
+            raise SystemExit(f"official_heads.py exited with {proc.returncode}:\n{proc.stderr}")
+        return json.loads(out.read_text())
+
+
 def main(args: Args) -> dict:
     if args.repeats < 3:
         raise SystemExit(f"--repeats {args.repeats}: at least 3 wanted (median)")
@@ -105,6 +136,12 @@ def main(args: Args) -> dict:
     if unknown or not args.paths:
         raise SystemExit(f"--paths {list(args.paths)}: choose from {list(PATHS)}")
     settings = [parse_setting(s) for s in args.settings]
+    if (args.official_python is None) != (args.official_repo is None):
+        raise SystemExit("--official-python and --official-repo go together")
+    for name in ("official_python", "official_repo"):
+        path = getattr(args, name)
+        if path is not None and not path.exists():
+            raise SystemExit(f"--{name.replace('_', '-')}: {path} does not exist")
     start = time.perf_counter()
     env_start = environment()
     ref_start = matmul_reference()
@@ -174,6 +211,13 @@ def main(args: Args) -> dict:
                     flush=True,
                 )
 
+    official = None
+    if args.official_repo is not None:
+        official = run_official(args, settings)
+        measured = {(r["ddim_steps"], r["vlm_len"]): r for r in official["rows"]}
+        for r in rows:
+            same = measured.get((r["ddim_steps"], r["vlm_len"])) if r["batch"] == 1 else None
+            r["official_same_run"] = same
     ref_end = matmul_reference()
     rate = 0.5 * (ref_start["gflops"] + ref_end["gflops"]) * 1e9
     for r in rows:
@@ -195,6 +239,7 @@ def main(args: Args) -> dict:
         "per_head_min_keys": layers.PER_HEAD_MIN_KEYS,
         "official_quoted_note": "issue 16's own measurement of the release's heads on a host "
         "of this kind, idle; not measured in this run",
+        "official_same_run": official,
         "rows": rows,
         "total_s": time.perf_counter() - start,
     }  # fmt: skip
@@ -207,18 +252,24 @@ def main(args: Args) -> dict:
 def print_table(result: dict, paths) -> None:
     rate = result["matmul_flops_per_s"]
     head = " | ".join(f"{p} s | {p} % of matmul" for p in paths)
+    which = "this run" if result["official_same_run"] else "quoted from issue 16"
     print(f"\n| B | N x L | floor GFLOP | floor s @{rate / 1e9:.0f} GFLOP/s | {head} | "
-          "official s (quoted) | official / shipped |")  # fmt: skip
+          f"official s ({which}) | official / shipped |")  # fmt: skip
     print("|---" * (5 + 2 * len(paths)) + "|---|")
     for r in result["rows"]:
         cells = " | ".join(
             f"{r[p]['median_s']:.3f} | {100 * r[p]['fraction_of_matmul_rate']:.0f}" for p in paths
         )
-        off = r["official_quoted_s"]
+        same = r.get("official_same_run")
+        if result["official_same_run"]:
+            off = same["median_s"] if same else None
+        else:
+            off = r["official_quoted_s"]
         ratio = f"{off / r['shipped']['median_s']:.1f}x" if off and "shipped" in r else "-"
+        off_text = f"{off:.2f}" if off else "-"
         print(
             f"| {r['batch']} | {r['ddim_steps']} x {r['vlm_len']} | {r['floor_flops'] / 1e9:.1f} | "
-            f"{r['floor_s_at_matmul_rate']:.2f} | {cells} | {off if off else '-'} | {ratio} |"
+            f"{r['floor_s_at_matmul_rate']:.2f} | {cells} | {off_text} | {ratio} |"
         )
 
 
