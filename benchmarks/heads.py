@@ -56,6 +56,7 @@ from flax import nnx
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from common import environment, matmul_reference, write_json  # noqa: E402
 from model import plan_flops, random_state  # noqa: E402
+from official_heads import parse_setting  # noqa: E402  (stdlib only: it runs under torch)
 
 from cfjax.models import chainflow as cf  # noqa: E402
 from cfjax.models import layers  # noqa: E402
@@ -78,16 +79,6 @@ class Args:
     official_python: pathlib.Path | None = None  # a Python with torch + diffusers==0.36.0
     official_repo: pathlib.Path | None = None  # a checkout of the official release
     out: pathlib.Path = RESULTS
-
-
-def parse_setting(text: str) -> tuple[int, int]:
-    try:
-        n, length = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise SystemExit(f"--settings: {text!r} is not 'NxL' (e.g. 4x2800)") from None
-    if n < 1 or length < 1:
-        raise SystemExit(f"--settings: {text!r}: N and L must be >= 1")
-    return n, length
 
 
 def heads_flops(cfg: cf.ChainFlowConfig, batch: int, length: int, steps: int) -> dict:
