@@ -2,6 +2,7 @@
 
     python benchmarks/heads.py                       # the run in results/heads.json
     python benchmarks/heads.py --settings 4x2800 --batches 1 8
+    python benchmarks/heads.py --preset small --settings 2x600   # minutes -> seconds (the test)
 
 What is timed: `ChainFlow.plan_from_tokens` of the `paper` preset (d 256, K 64, 5 AR decoders,
 4 refiner layers, 12 DiT blocks, scorer; 4 views x 16 = 64 scene tokens), i.e. everything
@@ -45,6 +46,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Literal
 from unittest import mock
 
 import jax
@@ -76,6 +78,7 @@ class Args:
     batches: tuple[int, ...] = (1,)
     repeats: int = 3  # timed calls per path after one warm-up (>= 3)
     paths: tuple[str, ...] = ("shipped", "fused")
+    preset: Literal["paper", "small"] = "paper"  # small: ChainFlowConfig.small, for the test
     official_python: pathlib.Path | None = None  # a Python with torch + diffusers==0.36.0
     official_repo: pathlib.Path | None = None  # a checkout of the official release
     out: pathlib.Path = RESULTS
@@ -138,15 +141,17 @@ def main(args: Args) -> dict:
     ref_start = matmul_reference()
     print(f"float32 2048^3 matmul: {ref_start['gflops']:.1f} GFLOP/s, load {os.getloadavg()}")
 
-    cfg = cf.ChainFlowConfig.paper()
+    cfg = cf.ChainFlowConfig.paper() if args.preset == "paper" else cf.ChainFlowConfig.small(8)
     abstract = nnx.eval_shape(lambda: cf.ChainFlow(cfg, rngs=nnx.Rngs(0)))
     graphdef, abstract_state = nnx.split(abstract)
     state = random_state(graphdef, abstract_state)
     head_params = sum(
         count_params(getattr(abstract, n)) for n in ("ego_encoder", "chain", "flow", "scorer")
     )
-    print(f"paper heads: {head_params:,} parameters, {cfg.encoder.num_output_tokens} scene tokens")
+    n_scene = cfg.encoder.num_output_tokens
+    print(f"{args.preset} heads: {head_params:,} parameters, {n_scene} scene tokens")
     max_steps = max(n for n, _ in settings)
+    quoted = OFFICIAL_QUOTED_S if args.preset == "paper" else {}
 
     def plan_heads(s, x, n):
         model = nnx.merge(graphdef, s)
@@ -180,7 +185,7 @@ def main(args: Args) -> dict:
                 total = sum(floor.values())
                 row = {
                     "batch": b, "ddim_steps": n, "vlm_len": length, "floor_flops": total,
-                    "floor_parts": floor, "official_quoted_s": OFFICIAL_QUOTED_S.get((n, length))
+                    "floor_parts": floor, "official_quoted_s": quoted.get((n, length))
                     if b == 1 else None,
                 }  # fmt: skip
                 first = outs[args.paths[0]]
@@ -219,7 +224,7 @@ def main(args: Args) -> dict:
         f"float32 2048^3 matmul at the end: {ref_end['gflops']:.1f} GFLOP/s, load {os.getloadavg()}"
     )
     result = {
-        "what": "ChainFlow.plan_from_tokens, paper preset heads, float32, random weights",
+        "what": f"ChainFlow.plan_from_tokens, {args.preset} preset heads, float32, random weights",
         "load_average_start": env_start["load_average"],
         "load_average_end": [round(v, 2) for v in os.getloadavg()],
         "matmul_reference_start": ref_start,
