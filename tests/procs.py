@@ -23,8 +23,13 @@ TAIL_LINES = 40
 
 # LLVM at -O0 and without its expensive passes: a third to a half of a train step's compile
 # time, but float results can differ from the optimised code by an ulp, so it is only for
-# worker processes whose numbers are compared with runs under the same flags.
-O0_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+# programs whose numbers are compared with programs compiled the same way: per executable
+# (`compile(compiler_options=O0_COMPILER_OPTIONS)`) or for a whole worker process (XLA_FLAGS).
+O0_COMPILER_OPTIONS = {
+    "xla_backend_optimization_level": 0,
+    "xla_llvm_disable_expensive_passes": True,
+}
+O0_XLA_FLAGS = " ".join(f"--{k}={str(v).lower()}" for k, v in O0_COMPILER_OPTIONS.items())
 
 
 def o0_env(**extra: str) -> dict:

@@ -14,6 +14,7 @@ import numpy as np
 import optax
 import pytest
 from flax import nnx
+from procs import O0_COMPILER_OPTIONS
 
 from cfjax.models import chainflow as cf
 from cfjax.models import layers
@@ -30,7 +31,7 @@ BATCH, VLM_LEN, VLM_DIM, BEV_CHANNELS, BEV_SIZE = 2, 5, 16, 3, 16
 # The train steps compile with LLVM at -O0 (a third of their compile time): bfloat16 and
 # float32 are compared under the same options, at tolerances far above the last-bit changes
 # -O0 makes (see conftest.FAST_COMPILE_FLAGS).
-CHEAP_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+CHEAP_COMPILE = O0_COMPILER_OPTIONS
 
 
 def tiny_config(dtype: str = "float32", use_flow: bool = True) -> cf.ChainFlowConfig:

@@ -9,6 +9,7 @@ import pytest
 from conftest import load_fixture
 from fixture_config import chainflow_config
 from flax import nnx
+from procs import O0_COMPILER_OPTIONS
 
 from cfjax.kinematics import rollout_bicycle_chain, rollout_unicycle
 from cfjax.models import torch_convert as tc
@@ -33,7 +34,7 @@ def assert_parity(got, want, tol=1e-4, name=""):
 
 # Tests run each tiny program once or twice, so XLA's compile time dominates: compile
 # with the CPU backend's cheap settings (numerics are unchanged up to float rounding).
-CHEAP_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+CHEAP_COMPILE = O0_COMPILER_OPTIONS
 
 
 def fast_jit(fn):

@@ -481,21 +481,17 @@ def test_two_processes_agree_on_a_flipped_shard_and_resume_equals_uninterrupted(
     """Two jax.distributed processes (gloo on CPU) train the toy with its encoder kernel
     FSDP-sharded across them, then flip a bit in process 1's data of checkpoint 6: both must
     fall back to step 4 with the same warning, and the resumed run must equal the first."""
-    import os
     import socket
     import sys
 
-    from procs import O0_XLA_FLAGS, Workers
+    from procs import Workers, o0_env
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     # XLA backend optimisation level 0, as the real-model workers: each run is compared with
     # another run of the same processes (same flags), and the checksums with themselves.
-    env = dict(
-        os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(pathlib.Path(__file__).parent),
-        XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {O0_XLA_FLAGS}".strip(),
-    )  # fmt: skip
+    env = o0_env(JAX_PLATFORMS="cpu", PYTHONPATH=str(pathlib.Path(__file__).parent))
     cmd = [sys.executable, __file__, str(port), str(tmp_path)]
     with Workers() as w:
         procs = [w.start(f"process {i}", cmd + [str(i)], env=env) for i in range(2)]

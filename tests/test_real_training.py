@@ -50,17 +50,14 @@ REPO = HERE.parent
 STEPS = 6  # checkpoints at steps 2, 4 and the final 6
 STAGE2_STEPS = 2  # of the CLI run
 TIMEOUT = 1200  # s per process; the machine may be busy with other tests
-# On top of the suite's flags (conftest.FAST_COMPILE_FLAGS), kept when those are overridden.
-O0 = procs.O0_XLA_FLAGS
 
 
 def _env(root: pathlib.Path, **extra: str) -> dict:
-    env = dict(
-        os.environ,
+    # -O0 on top of the suite's flags (conftest.FAST_COMPILE_FLAGS)
+    env = procs.o0_env(
         JAX_PLATFORMS="cpu",
         PYTHONPATH=os.pathsep.join([str(HERE), str(REPO)]),
         JAX_COMPILATION_CACHE_DIR=str(root / "xla_cache"),
-        XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} {O0}".strip(),
     )
     for name in ("CFJAX_DISTRIBUTED", "CFJAX_COORDINATOR", "CFJAX_NUM_PROCESSES",
                  "CFJAX_PROCESS_ID"):  # fmt: skip
