@@ -239,7 +239,9 @@ def _fma(a: float, b: float, c: float) -> float:
 @pytest.mark.usefixtures("x64")
 def test_relative_angle_rounds_as_numpy_and_is_nan_for_points_dead_ahead():
     # Points exactly on the heading line at UTM-size coordinates: the dot product of the two
-    # unit vectors rounds to 1 or just above it (NaN), as numpy's does on the same inputs.
+    # unit vectors rounds to 1 or just above it (NaN), as numpy's does on the same inputs
+    # with OpenBLAS's fma kernel. Other hosts' kernels round the plain sum (`_numpy_dot2`):
+    # there numpy's dot must be that sum, and cfjax still follows the fma.
     rng = np.random.default_rng(0)
     n = 400
     pose = np.stack([rng.uniform(3e5, 4.7e6, n), rng.uniform(1e5, 4.7e6, n),
@@ -247,15 +249,18 @@ def test_relative_angle_rounds_as_numpy_and_is_nan_for_points_dead_ahead():
     r = rng.uniform(3.0, 60.0, n)
     point = pose[:, :2] + r[:, None] * np.stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])], -1)
     got = np.asarray(jax.jit(relative_angle_deg)(jnp.asarray(pose), jnp.asarray(point)))
-    want = []
+    want, host_fma, host_plain = [], [], []
     for (x, y, h), (px, py) in zip(pose, point):
         v0, v1 = px - x, py - y
         norm = np.sqrt(_fma(v1, v1, v0 * v0))
         u0, u1 = v0 / norm, v1 / norm
         e0, e1 = np.cos(h), np.sin(h)
-        want.append(_fma(e1, u1, e0 * u0))  # fma(a1, b1, a0 b0): numpy's 2-vector dot
+        want.append(_fma(e1, u1, e0 * u0))  # fma(a1, b1, a0 b0): the fma kernel's 2-vector dot
         numpy_dot = np.dot(np.array([e0, e1]), np.array([v0, v1]) / np.linalg.norm([v0, v1]))
-        assert numpy_dot == want[-1]
+        host_fma.append(numpy_dot == want[-1])
+        plain_norm = np.sqrt(v0 * v0 + v1 * v1)
+        host_plain.append(numpy_dot == e0 * (v0 / plain_norm) + e1 * (v1 / plain_norm))
+    assert all(host_fma) or all(host_plain), "numpy's 2-vector dot is neither rounding"
     want = np.asarray(want)
     np.testing.assert_array_equal(np.isnan(got), want > 1.0)
     assert 0 < np.sum(want > 1.0) < n

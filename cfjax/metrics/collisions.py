@@ -50,9 +50,14 @@ def relative_angle_deg(
 
 
 def _numpy_dot2(a: Float[Array, "... 2"], b: Float[Array, "... 2"]) -> Float[Array, "..."]:
-    """a . b rounded as numpy's `dot` / `linalg.norm` of 2-vectors round it on x86-64
-    (OpenBLAS): fma(a1, b1, a0 b0). The barrier keeps a0 b0 a rounded product, and XLA's CPU
-    and GPU backends contract the remaining multiply-add into that fma."""
+    """a . b rounded as numpy's `dot` / `linalg.norm` of 2-vectors round it with OpenBLAS's
+    Haswell-class x86-64 kernel: fma(a1, b1, a0 b0). The barrier keeps a0 b0 a rounded
+    product, and XLA's CPU and GPU backends contract the remaining multiply-add into that fma.
+    The rounding is the BLAS kernel's, so it depends on the host numpy runs on: on an AMD EPYC
+    host OpenBLAS picks a kernel that rounds the plain sum a0 b0 + a1 b1 (seen for 4,000 of
+    4,000 UTM-size dot products, 12 % of which differ from the fma in the last bit). cfjax
+    keeps one rounding everywhere, the fma; NAVSIM run on such a host can differ from it, and
+    from itself elsewhere, for agents exactly on the ego's heading line."""
     first = lax.optimization_barrier(a[..., 0] * b[..., 0])
     return a[..., 1] * b[..., 1] + first
 
