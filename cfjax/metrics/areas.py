@@ -470,11 +470,7 @@ def ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config:
     tables = _polygon_tables(scenes)
 
     n_vert = scenes.polygon_vertices.shape[-2]
-    chunked = (
-        config.chunks_per_window is not None
-        and config.edges_per_window is None
-        and n_vert > _CHUNKED_ABOVE
-    )
+    chunked = config.chunks_per_window is not None and n_vert > _CHUNKED_ABOVE
     if chunked:
         tables = _chunk_tables(tables, config.chunk_edges)
 
@@ -490,12 +486,12 @@ def ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config:
     def clamp(polygons, edges, chunks=None):
         return _Budget(min(polygons, n_poly, 32), edges, chunks)
 
-    second_chunks = config.second_chance_chunks if chunked else None
-    if config.second_chance_edges is not None:
-        second_chunks = None
-    second = clamp(config.second_chance_polygons, config.second_chance_edges, second_chunks)
-    first = clamp(config.polygons_per_window, config.edges_per_window,
-                  config.chunks_per_window if chunked else None)  # fmt: skip
+    if chunked:
+        second = clamp(config.second_chance_polygons, None, config.second_chance_chunks)
+        first = clamp(config.polygons_per_window, None, config.chunks_per_window)
+    else:
+        second = clamp(config.second_chance_polygons, config.second_chance_edges)
+        first = clamp(config.polygons_per_window, config.edges_per_window)
     areas, overflow = run(first)
     capacity = min(n_windows, max(1, math.ceil(config.second_chance_fraction * n_windows)))
     # The overflowing windows in index order, padded to whole passes with n_windows.

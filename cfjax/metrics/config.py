@@ -37,17 +37,20 @@ class PDMConfig:
     nan_relative_angle: bool = True
     # Performance only (results are exact either way, see `areas.ego_areas_batch`): per
     # window of 41 / cull_windows steps, the polygon rings tested after the bounding-box cull
-    # and the edges tested after the edge cull (`areas._window_areas`); None tests every ring
-    # / every edge of those. Windows over budget are redone with the second-chance budget,
+    # and, of rings tested whole, the edges tested after the edge cull (`areas._window_areas`:
+    # those that can meet a window point's crossing ray); None tests every ring / every edge
+    # of those. Windows over budget are redone with the second-chance budget,
     # second_chance_fraction of the windows per pass (one pass where that many suffice).
+    # The edge cull halves the world scenes' area test: of a window's 8 x 20 ring edges,
+    # 15 are kept on average (2 windows in 1,000 keep more than 48).
     polygons_per_window: int | None = 8
-    edges_per_window: int | None = None
+    edges_per_window: int | None = 48
     cull_windows: int = 4
-    # Rings of more than 32 edges (NAVSIM's) are cut into chunks of `chunk_edges` edges: the
-    # tiers test only the chunks that can meet a window point's crossing ray or hold one, at
-    # most chunks_per_window per window (`areas._pick_chunks`; None: every edge of the rings).
-    # Unused with edges_per_window; the second tier uses second_chance_chunks (unless
-    # second_chance_edges).
+    # Rings of more than 32 edges (NAVSIM's) are cut into chunks of `chunk_edges` edges
+    # instead: the tiers test only the chunks that can meet a window point's crossing ray or
+    # hold one, at most chunks_per_window (second tier: second_chance_chunks) per window
+    # (`areas._pick_chunks`). With chunks_per_window None they are tested whole like short
+    # rings, with the edge budgets.
     chunk_edges: int = 8
     chunks_per_window: int | None = 40
     second_chance_polygons: int = 16
