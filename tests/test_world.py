@@ -177,9 +177,9 @@ def test_text_encoder_is_frozen_and_variable_length():
     np.testing.assert_array_equal(a, again)
     green = enc.encode(["Green light ahead."])[0]
     assert not np.allclose(a, green)
-    # Padding one caption in a batch does not change it (masked attention).
+    # A caption's states never depend on its batch-mates, to the bit.
     alone = enc.encode(["The road left is closed; detour right."])[0]
-    np.testing.assert_allclose(alone, b, atol=1e-5)
+    np.testing.assert_array_equal(alone, b)
     wide = FrozenTextEncoder(dim=1536, layers=1, heads=8).encode(["Red light."])[0]
     assert wide.shape == (3, 1536) and np.isfinite(wide).all()
 

@@ -1,9 +1,10 @@
 """NAVSIM v1.1's comfort sub-score: Savitzky-Golay filtered signals, strict bounds.
 
 Savitzky-Golay in scipy's 'interp' mode is linear in the signal, so each stage is one fixed
-41 x 41 matrix S, built once by filtering the identity with scipy (bit-identical to the
-operators NAVSIM ships). Every stage is rounded to 8 decimals, as the official code does,
-and the jerk window is NAVSIM's even window of 8:
+41 x 41 matrix S, built once by filtering the identity with scipy (the operators NAVSIM's
+filter applies, to the last bits of the host's LAPACK: scipy fits by least squares, and its
+rounding differs between CPUs by a few ulp). Every stage is rounded to 8 decimals, as the
+official code does, and the jerk window is NAVSIM's even window of 8:
 
     lon_acc = S41(ax),  lat_acc = S41(ay)
     jerk    = J41(S8(hypot(ax, ay))),  lon_jerk = J41(S8(ax))       (S8: EVEN window 8)

@@ -123,29 +123,29 @@ class FrozenTextEncoder:
         return pe
 
     def encode(self, texts: list[str]) -> list[np.ndarray]:
-        """Hidden states (L_i, D) float32 for each text (unpadded)."""
-        tokens = [tokenize(t, self.vocab) for t in texts]
-        lengths = np.array([len(t) for t in tokens])
-        n, length = len(tokens), int(lengths.max())
-        ids = np.zeros((n, length), np.int32)
-        mask = np.arange(length)[None] < lengths[:, None]
-        for i, t in enumerate(tokens):
-            ids[i, : len(t)] = t
-        h = self.embed[ids] + self._positions(length)[None]
+        """Hidden states (L_i, D) float32 for each text, each encoded on its own.
+
+        Why one text at a time, not padded into one batch: a padded text's states depended
+        on its batch-mates in the last bits on some CPUs (BLAS kernels picked by the padded
+        shape), so a data set's bytes would have depended on how its captions were grouped.
+        """
+        return [self._encode_one(tokenize(t, self.vocab)) for t in texts]
+
+    def _encode_one(self, ids: np.ndarray) -> np.ndarray:
+        length = len(ids)
+        h = self.embed[ids] + self._positions(length)
         hd = self.dim // self.heads
-        bias = np.where(mask[:, None, None, :], 0.0, -1e9).astype(np.float32)
         for wqkv, wo, w1, w2 in self.blocks:
             qkv = _layer_norm(h) @ wqkv
-            q, k, v = np.split(qkv.reshape(n, length, 3, self.heads, hd), 3, axis=2)
-            q, k, v = (x[:, :, 0].transpose(0, 2, 1, 3) for x in (q, k, v))  # (n, H, L, hd)
-            logits = q @ k.transpose(0, 1, 3, 2) / np.sqrt(hd) + bias
+            q, k, v = np.split(qkv.reshape(length, 3, self.heads, hd), 3, axis=1)
+            q, k, v = (x[:, 0].transpose(1, 0, 2) for x in (q, k, v))  # (H, L, hd)
+            logits = q @ k.transpose(0, 2, 1) / np.sqrt(hd)
             logits -= logits.max(-1, keepdims=True)
             att = np.exp(logits)
             att /= att.sum(-1, keepdims=True)
-            ctx = (att @ v).transpose(0, 2, 1, 3).reshape(n, length, self.dim)
+            ctx = (att @ v).transpose(1, 0, 2).reshape(length, self.dim)
             h = h + ctx @ wo
             u = _layer_norm(h) @ w1
             gelu = 0.5 * u * (1.0 + np.tanh(0.7978845608 * (u + 0.044715 * u**3)))
             h = h + gelu @ w2
-        out = _layer_norm(h).astype(np.float32)
-        return [out[i, : lengths[i]] for i in range(n)]
+        return _layer_norm(h).astype(np.float32)
