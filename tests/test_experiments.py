@@ -347,6 +347,26 @@ def test_launchers_print_run_faults_in_one_line(monkeypatch, capsys, error, code
         assert err == f"error: {error}" and "Traceback" not in err
 
 
+def test_main_job_seed_flag_sets_every_stages_train_seed(monkeypatch, capsys):
+    from cfjax.experiments import main as main_launcher
+
+    seen = {}
+
+    def record(run_dir, **kwargs):
+        seen.update(kwargs, run_dir=run_dir)
+
+    monkeypatch.setattr(main_launcher, "main_job", record)
+    assert main_launcher.main(["--seed", "3", "--run-dir", "runs/seed3"]) == 0
+    assert seen["train"] == {"seed": 3} and seen["run_dir"] == "runs/seed3"
+    config = main_launcher.main_config(seen["run_dir"], train=seen["train"])
+    assert config.train.seed == 3 and config.data.seed == 0 and config.workdir == "runs/seed3"
+    monkeypatch.undo()
+    # A negative seed is refused before anything runs, naming the field.
+    assert main_launcher.main(["--seed", "-1", "--run-dir", "/nonexistent/run"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "train.seed" in err and "Traceback" not in err
+
+
 # --- Resume with a changed config ------------------------------------------------------------
 
 

@@ -22,7 +22,9 @@ eval_twin.* for the twin split, pictures/, timings.json; the two sub-runs bev_vl
 with config.json, per-stage metrics and checkpoints, each loadable with
 `cfjax.load_planner`; stage I lives in bev_vlm/). Running it again resumes: finished stages are
 loaded, not retrained; a changed config is refused (`--overwrite` starts over,
-`--allow-config-change` continues anyway).
+`--allow-config-change` continues anyway). `--seed N --run-dir runs/seedN` trains every
+stage with another train seed on the same data set and evaluation noise, for the spread
+between seeds.
 Each method's row of a table also gives its PDMS minus the row above's, paired scene by
 scene, with the standard error of that mean difference, marked when within 2 SE (the two
 rows are not told apart by these scenes). Multi-host: CFJAX_DISTRIBUTED=1 and the variables
@@ -182,6 +184,12 @@ def main(argv: list[str] | None = None) -> int:
         "the BEV row then trains its own stage I with the states withheld",
     )  # fmt: skip
     parser.add_argument(
+        "--seed", type=int, default=None,
+        help="train.seed of every stage (initialisation, dropout, noise, data order; default "
+        "quickstart's 0); the data set and the evaluation noise stay fixed, so runs of "
+        "several seeds are compared scene by scene. Give each seed its own --run-dir",
+    )  # fmt: skip
+    parser.add_argument(
         "--data-path", default=None,
         help="the synthetic data set's folder (default data/synth; generated if missing)",
     )  # fmt: skip
@@ -193,6 +201,13 @@ def main(argv: list[str] | None = None) -> int:
         overrides["model"] = {"scorer__serial_vlm_context": True}
     if args.data_path:
         overrides["data"] = {"path": args.data_path}
+    if args.seed is not None:
+        overrides["train"] = {"seed": args.seed}
+    try:  # a bad value is one line naming its flag, before anything runs
+        main_config(args.run_dir, **overrides)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     distributed_from_env()  # before any JAX computation
     return exit_code(
         main_job, args.run_dir, overwrite=args.overwrite,
