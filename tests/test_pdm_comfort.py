@@ -17,13 +17,14 @@ _checks = jax.jit(C.comfort_checks)
 def test_operators_equal_the_shipped_matrices():
     # scipy fits the filters by least squares through the host's LAPACK, whose kernels round
     # differently from CPU to CPU: bit-identical on the host that made the fixtures, within
-    # 4.2e-16 (about 2 ulp) on an AMD EPYC host. NAVSIM's own filter rounds the same way.
+    # 14 eps of each operator's largest entry on an AMD EPYC host (4.2e-16 for acc_lonlat);
+    # NAVSIM's own filter rounds the same way. The signals are rounded to 8 decimals.
     shipped = load_fixture("navsim_pdm/savgol_operators.npz")
     ours = C.savgol_operators()
     assert set(ours) == set(shipped)
     for name, op in ours.items():
         scale = np.max(np.abs(shipped[name]))
-        np.testing.assert_allclose(op, shipped[name], rtol=0, atol=16 * np.finfo(float).eps * scale,
+        np.testing.assert_allclose(op, shipped[name], rtol=0, atol=64 * np.finfo(float).eps * scale,
                                    err_msg=name)  # fmt: skip
 
 
