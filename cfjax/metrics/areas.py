@@ -434,12 +434,13 @@ def per_proposal(fn):
 def ego_areas_batch(scenes: PDMScene, states: Float[Array, "B N 41 11"], config: PDMConfig):
     """`ego_areas` for every proposal of every scene through exact tiers.
 
-    Tier 1 tests every window with the small budget (with rings of more than 32 edges:
-    only the `chunks_per_window` edge chunks of its rings that can matter, `_pick_chunks`;
-    more chunks overflow too; tier 2 then allows `second_chance_chunks`); the windows that
-    overflow it are
-    redone with the second-chance budget, compacted, `second_chance_fraction` of the
-    windows per pass of a loop (one pass in the common case). Only if some window overflows
+    Tier 1 tests every window with the small budget: of rings of at most 32 edges, the
+    `edges_per_window` edges that can meet a crossing ray (`_window_areas`; tier 2:
+    `second_chance_edges`); of longer rings, the `chunks_per_window` edge chunks that can
+    matter (`_pick_chunks`; tier 2: `second_chance_chunks`). More rings, edges or chunks
+    overflow. The windows that overflow tier 1 are redone with the second-chance budget,
+    compacted, `second_chance_fraction` of the windows per pass of a loop (one pass in the
+    common case). Only if some window overflows
     that too does a lax.cond test every ring: the result never depends on the settings, only
     the time does.
     Why a loop of passes and not one pass plus a fallback that redoes every window: each
