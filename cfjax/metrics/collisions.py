@@ -55,7 +55,7 @@ def _numpy_dot2(a: Float[Array, "... 2"], b: Float[Array, "... 2"]) -> Float[Arr
     product, and XLA's CPU and GPU backends contract the remaining multiply-add into that fma.
     The rounding is the BLAS kernel's, so it depends on the host numpy runs on: on an AMD EPYC
     host OpenBLAS picks a kernel that rounds the plain sum a0 b0 + a1 b1 (seen for 4,000 of
-    4,000 UTM-size dot products, 12 % of which differ from the fma in the last bit). cfjax
+    4,000 UTM-size dot products, 11 % of which differ from the fma in the last bit). cfjax
     keeps one rounding everywhere, the fma; NAVSIM run on such a host can differ from it, and
     from itself elsewhere, for agents exactly on the ego's heading line."""
     first = lax.optimization_barrier(a[..., 0] * b[..., 0])
