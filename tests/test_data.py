@@ -112,6 +112,29 @@ def test_iterator_resumes_at_same_element(split_dir):
     assert next(threaded)["scene_id"].tolist() == expected[0].tolist()
 
 
+def test_unthreaded_iterator_reads_only_what_is_asked_for(split_dir, monkeypatch):
+    # num_threads 0 reads in the caller's thread, one batch per `next`: never grain's
+    # default 16 threads reading 500 batches ahead of the training loop.
+    import threading
+
+    from cfjax.data import loader
+
+    reads = []  # (source, thread) of every scene read, other tests' lingering readers too
+    read = loader.SceneSource.__getitem__
+
+    def spy(self, i):
+        reads.append((self, threading.get_ident()))
+        return read(self, i)
+
+    monkeypatch.setattr(loader.SceneSource, "__getitem__", spy)
+    it = make_iterator(split_dir, batch_size=3, seed=4)
+    for n in (1, 2):
+        next(it)
+        ours = [thread for source, thread in reads if source is it.scene_source]
+        assert len(ours) == 3 * n
+    assert set(ours) == {threading.get_ident()}
+
+
 def test_seeded_shuffle_and_process_sharding(split_dir):
     def order(**kw):
         ds = make_dataset(split_dir, batch_size=1, num_epochs=1, **kw)

@@ -878,7 +878,9 @@ def make_iterator(
     """Iterator over batches of `make_dataset`; it has get_state() / set_state(state).
 
     num_threads > 0 reads and pads scenes in that many background threads (grain
-    ReadOptions) with a prefetch buffer of 2 batches; the state stays checkpointable.
+    ReadOptions) with a prefetch buffer of 2 batches; 0 reads each batch in the thread that
+    calls `next` (the training loop's `DevicePrefetch` thread, for one). The state stays
+    checkpointable either way, in the same format.
     on_bad_scene "skip" leaves out scenes that fail decoding or validation; the iterator's
     `skipped_scenes` (messages naming file and scene) and `num_skipped_scenes` report them.
     check: validate every scene read (schema, finiteness, BEV size, VLM width).
@@ -887,11 +889,11 @@ def make_iterator(
         raise ValueError(f"make_iterator: num_threads {num_threads!r}, wanted an integer >= 0")
     ds = make_dataset(path, batch_size, on_bad_scene=on_bad_scene, check=check, **kw)
     source = ds.scene_source
-    if num_threads > 0:
-        opts = grain.ReadOptions(num_threads=num_threads, prefetch_buffer_size=2)
-        it = iter(ds.to_iter_dataset(opts))
-    else:
-        it = iter(ds)
+    # Never grain's defaults (`iter(ds)`: 16 threads, 500 batches ahead): on a 2-core host
+    # they read a whole stage's batches at its start, and their GIL traffic made the
+    # set-up and tracing of the first train step take 14 s instead of 4.5 s.
+    opts = grain.ReadOptions(num_threads=num_threads, prefetch_buffer_size=2 if num_threads else 0)
+    it = iter(ds.to_iter_dataset(opts))
     it.scene_source = source
     it.skipped_scenes = list(source.skipped)
     it.num_skipped_scenes = source.num_skipped
