@@ -350,3 +350,22 @@ def test_culls_on_world_scenes_equal_testing_everything():
     n_near = np.asarray(P._near_polygons(scene, lo.reshape(8, -1, 2), hi.reshape(8, -1, 2)).sum(-1))
     over = np.mean(n_near > default.polygons_per_window)
     assert 0 < over <= default.second_chance_fraction, over
+
+
+def test_score_trajectories_compiles_once_for_planner_and_baseline_outputs():
+    # A planner's trajectories carry the mesh's sharding, the constant-velocity baseline's
+    # none; the evaluation must not compile the PDM score once for each.
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from cfjax.training import evaluate as ev
+    from cfjax.training.sharding import make_mesh
+
+    scene = _road_scene([(0, 25.0, 0.0, 0.0, 0.0, 4.6, 1.9)])
+    plain = jnp.asarray(_straight(10.0)[None], jnp.float32)
+    sharded = jax.device_put(plain, NamedSharding(make_mesh(), PartitionSpec()))
+    before = ev._score_one._cache_size()
+    a = ev.score_trajectories(scene, sharded)
+    b = ev.score_trajectories(scene, plain)
+    assert ev._score_one._cache_size() - before <= 1
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    assert float(a["nc"][0]) == 0.0

@@ -87,6 +87,9 @@ def score_trajectories(
     with PDM-Closed's 41 stored `reference_states` (a packed NAVSIM set) scores EP against
     them, as navsim does, instead of simulating the 8 reference poses."""
     ref = None if batch is None or "reference_states" not in batch else batch["reference_states"]
+    # Through the host: a planner's output carries the mesh's sharding, a baseline's none,
+    # and jit compiles the score once per argument sharding (7 s each on a 2-core host).
+    trajectories = jnp.asarray(np.asarray(trajectories))
     out = _score_one(scenes, trajectories, None if ref is None else jnp.asarray(ref))
     if batch is not None and all(k in batch for k in _EXTENDED_KEYS):
         facts = {k: jnp.asarray(batch[k]) for k in _EXTENDED_KEYS}
