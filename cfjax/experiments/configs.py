@@ -59,12 +59,18 @@ def small_model() -> ChainFlowConfig:
     """`ChainFlowConfig.small` (trains on a 2-core CPU) with rank-8 LoRA and a DiT that
     predicts the clean residual. The eps prediction of the release made every candidate
     worse at a few hundred stage-II steps: DDIM amplifies an undertrained eps model's
-    shrunken predictions, while a sample model starts as "proposal unchanged"."""
+    shrunken predictions, while a sample model starts as "proposal unchanged".
+
+    The DiT blocks are rematerialised in the backward pass (`FlowConfig.remat`): at these
+    tiny shapes a CPU step is bound by moving the activations the scan saves, not by
+    arithmetic, and recomputing them made the stage-II step about 15 % faster (0.35 ->
+    0.30 s at batch 16 on a 2-core host; same losses, parameters within 1e-9 after three
+    steps)."""
     base = ChainFlowConfig.small(bev_channels=8, bev_size=64, vlm_dim=64)
     return dataclasses.replace(
         base,
         encoder=dataclasses.replace(base.encoder, lora_rank=8),
-        flow=dataclasses.replace(base.flow, prediction="sample"),
+        flow=dataclasses.replace(base.flow, prediction="sample", remat=True),
     )
 
 
