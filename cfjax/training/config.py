@@ -95,7 +95,8 @@ class DataConfig:
     vlm_dim: int = 64
     """Width of the VLM hidden states: of a generated set, and what the data set must have."""
     num_threads: int = 0
-    """Background threads that read and pad training scenes (0: in the training thread)."""
+    """Background threads that read and pad training scenes (0: none; each batch is read by
+    the thread that asks for it, the training loop's prefetch thread)."""
     withhold_vlm: bool = False
     """Give the model no VLM states (every token masked and zeroed) in training and
     evaluation: the BEV-only ablation of a model that reads them."""
