@@ -8,10 +8,15 @@ import dataclasses
 import inspect
 import json
 import math
+import os
 import pathlib
 import re
 import shutil
+import signal
+import threading
+import time
 
+import jax
 import numpy as np
 import pytest
 import real_chainflow as R
@@ -582,3 +587,83 @@ def test_wheel_holds_no_top_level_experiments_package():
     from experiments import train as train_shim
 
     assert train_shim.main is launcher.main and main_shim.main is main_launcher.main
+
+
+# --- The main job's rows side by side ----------------------------------------------------------
+
+
+def test_rows_side_by_side_give_results_in_task_order_and_a_failure_waits_for_the_rest(capsys):
+    from cfjax.experiments.main import run_tasks
+
+    finished = []
+
+    def slow(stop):
+        time.sleep(0.5)  # still running when the other row fails
+        finished.append("slow")
+        return 1
+
+    def broken(stop):
+        raise ValueError("row broke")
+
+    done, took = run_tasks({"slow": slow, "quick": lambda stop: 2}, side_by_side=True)
+    assert list(done.items()) == [("slow", 1), ("quick", 2)] and set(took) == {"slow", "quick"}
+    finished.clear()
+    with pytest.raises(ValueError, match="row broke"):
+        run_tasks({"slow": slow, "broken": broken}, side_by_side=True)
+    assert finished == ["slow"]  # what the other row trains is not thrown away
+    err = capsys.readouterr().err
+    assert "broken failed (ValueError: row broke); still running: slow" in err
+    with pytest.raises(ValueError, match="row broke"):  # in turn: the first failure ends it
+        run_tasks({"broken": broken, "slow": slow}, side_by_side=False)
+    assert finished == ["slow"]
+
+
+def test_ctrl_c_while_rows_run_side_by_side_stops_them_and_is_raised():
+    from cfjax.experiments.main import run_tasks
+
+    seen, started = [], threading.Barrier(2, timeout=60)
+
+    def row(stop):
+        started.wait()
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C reaches the main thread, which waits
+        seen.append(stop.wait(60))
+
+    def other(stop):
+        started.wait()
+        seen.append(stop.wait(60))
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_tasks({"a": row, "b": other}, True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert seen == [True, True]  # both rows were told to stop, and had ended
+
+
+def test_a_stage_lowered_ahead_is_the_program_the_stage_compiles(tiny_data, tmp_path):
+    """`loop.lower_stage` (shapes only: no state, no step) gives the very program that
+    `run_stage` compiles from its state and prefetched batch (`loop._set_up`,
+    `DevicePrefetch`), so a compile ahead fills the compilation cache the stage reads.
+    The real tiny stage II: its batch holds an int64 scene id and its Chain a scan."""
+    from cfjax.training import loop
+
+    manifest = R.read_manifest(tiny_data)
+    config = R.run_config(tiny_data, tmp_path, 1, 2)
+    config = dataclasses.replace(
+        config, train=dataclasses.replace(config.train, online_pdm_targets=False)
+    )  # the PDM score would be most of the tracing time
+    spec = R.stage_spec(config, manifest, 2, validate=False)
+    ahead = loop.lower_stage(spec).as_text()
+    mesh, _, _, state, _, train_step = loop._set_up(spec, None)
+    batch, _ = next(loop.DevicePrefetch(spec.make_data(), mesh, 0, 1))
+    assert ahead == train_step.lower(state, batch, jax.random.key(spec.seed + 1)).as_text()
+
+
+@pytest.mark.parametrize("section, values", [("train", {"stage2_steps": 0}),
+                                             ("model", {"use_flow": False})])  # fmt: skip
+def test_main_job_without_a_flow_is_refused_naming_the_field(section, values):
+    from cfjax.experiments.main import main_config
+
+    with pytest.raises(ValueError, match=re.escape(f"{section}.{next(iter(values))}")):
+        main_config("runs/x", **{section: values})

@@ -8,6 +8,7 @@ fresh processes, by test_real_training.py; it subsumes the toy-model version tha
 from __future__ import annotations
 
 import json
+import threading
 
 import jax
 import numpy as np
@@ -99,3 +100,51 @@ def test_device_prefetch_reads_exactly_count_batches():
     assert data.position == 3
     assert isinstance(got[0][0]["x"], jax.Array)
     assert got[0][0]["x"].sharding == shd.batch_sharding(mesh)
+
+
+# --- Stages side by side (the main job's rows) ----------------------------------------------
+
+
+def test_a_stage_told_to_stop_keeps_its_checkpoints_and_resumes_to_the_same_result(
+    tmp_path, monkeypatch
+):
+    """`stop`, set by another thread (Ctrl-C while rows train side by side), ends the stage
+    before its next step; what it saved stays, and the resume ends where an unstopped run
+    does."""
+    stop = threading.Event()
+    save = ck.Checkpointer.save
+
+    def save_then_stop(self, step, *args, **kwargs):
+        save(self, step, *args, **kwargs)
+        if step == 4:
+            stop.set()
+
+    monkeypatch.setattr(ck.Checkpointer, "save", save_then_stop)
+    spec = toy_stage(total_steps=8, checkpoint_every=2, prefetch=2)
+    with pytest.raises(loop.StageStopped, match="stopped before step 5"):
+        loop.run_stage(spec, tmp_path / "a", stop=stop)
+    assert ck.Checkpointer(tmp_path / "a" / "checkpoints").steps() == [2, 4]
+    monkeypatch.undo()
+    resumed = loop.run_stage(spec, tmp_path / "a", stop=threading.Event())
+    whole = loop.run_stage(spec, tmp_path / "b")
+    assert resumed.step == whole.step == 8
+    for a, b in zip(_params(resumed), _params(whole)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_stages_side_by_side_train_exactly_as_in_turn(tmp_path):
+    from cfjax.experiments.main import run_tasks
+
+    def task(folder):
+        spec = toy_stage(total_steps=6, checkpoint_every=3, prefetch=2)
+        return lambda stop: loop.run_stage(spec, folder, stop=stop)
+
+    runs = {}
+    for side_by_side in (True, False):
+        tasks = {n: task(tmp_path / f"{side_by_side}_{n}") for n in ("x", "y")}
+        runs[side_by_side], took = run_tasks(tasks, side_by_side)
+        assert list(runs[side_by_side]) == ["x", "y"] and set(took) == {"x", "y"}
+    results = [r for by in runs.values() for r in by.values()]
+    for other in results[1:]:
+        for a, b in zip(_params(results[0]), _params(other)):
+            np.testing.assert_array_equal(a, b)

@@ -214,7 +214,51 @@ class MetricWriter:
             self.tb.close()
 
 
-def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
+def _set_up(spec: StageSpec, mesh, abstract: bool = False):
+    """(mesh, lr schedule, graphdef, train state, its shardings, jitted train step)."""
+    t = spec.train
+    mesh = mesh or shd.make_mesh(t.fsdp)
+    tx, schedule = optim.make_optimizer(
+        spec.total_steps, t.batch_size, t.base_lr, t.weight_decay, t.warmup_fraction
+    )
+    graphdef, state, shardings = st.init_train_state(
+        spec.make_model, spec.trainable, tx, mesh, spec.seed,
+        init_params=None if abstract else spec.init_params, abstract=abstract,
+    )  # fmt: skip
+    train_step = st.make_train_step(graphdef, tx, spec.loss_fn, mesh, shardings)
+    return mesh, schedule, graphdef, state, shardings, train_step
+
+
+def lower_stage(spec: StageSpec, mesh=None) -> jax.stages.Lowered:
+    """The stage's train step lowered from shapes alone: no state is built, no step runs.
+    The shapes of one batch are read from `spec.make_data()`; `spec.init_params` is not
+    called (it only rewrites values). Its program is the one `run_stage` compiles, so its
+    `.compile()` ahead, with JAX's persistent compilation cache on, is what `run_stage`
+    then loads instead of compiling."""
+    spec.check()
+    mesh, _, _, state, _, train_step = _set_up(spec, mesh, abstract=True)
+    count = jax.process_count()  # the step sees the global batch; the loader gives a share
+    sharding = shd.batch_sharding(mesh)
+
+    # As `shd.shard_batch` puts it: without the sharding, the program differs in a few
+    # function names, which is enough to miss the compilation cache.
+    def like_on_device(x):
+        dtype = jax.dtypes.canonicalize_dtype(x.dtype)  # e.g. an int64 id becomes int32
+        return jax.ShapeDtypeStruct((x.shape[0] * count, *x.shape[1:]), dtype, sharding=sharding)
+
+    batch = jax.tree.map(like_on_device, next(spec.make_data()))
+    rng = jax.eval_shape(lambda: jax.random.key(spec.seed + 1))
+    return train_step.lower(state, batch, rng)
+
+
+class StageStopped(KeyboardInterrupt):
+    """A stage told to stop (`run_stage(stop=...)`) between two steps: what was saved stays
+    and the next run resumes from it, as after Ctrl-C."""
+
+
+def run_stage(
+    spec: StageSpec, workdir: pathlib.Path, mesh=None, stop: threading.Event | None = None
+) -> StageResult:
     """Train one stage in `workdir`, resuming from its newest readable checkpoint.
 
     The caller applies the --resume / --overwrite rules (`ck.prepare_run_folder`) first.
@@ -225,19 +269,12 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
     `ck.CheckpointMismatchError`; an unreadable one is moved aside (see
     `ck.Checkpointer.restore_latest`). A finished stage (checkpoint at `total_steps`)
     returns at once with its parameters and recorded validation metrics; if its validation
-    had failed, only the validation runs again.
+    had failed, only the validation runs again. `stop` (set by another thread, e.g. on
+    Ctrl-C while stages train side by side) raises `StageStopped` before the next step.
     """
     spec.check()
     t = spec.train
-    # --- Set up mesh, optimiser and state ---------------------------------------------
-    mesh = mesh or shd.make_mesh(t.fsdp)
-    tx, schedule = optim.make_optimizer(
-        spec.total_steps, t.batch_size, t.base_lr, t.weight_decay, t.warmup_fraction
-    )
-    graphdef, state, shardings = st.init_train_state(
-        spec.make_model, spec.trainable, tx, mesh, spec.seed, init_params=spec.init_params
-    )
-    train_step = st.make_train_step(graphdef, tx, spec.loss_fn, mesh, shardings)
+    mesh, schedule, graphdef, state, shardings, train_step = _set_up(spec, mesh)
     data = spec.make_data()
     rng = jax.random.key(spec.seed + 1)
 
@@ -285,6 +322,8 @@ def run_stage(spec: StageSpec, workdir: pathlib.Path, mesh=None) -> StageResult:
         t_last, n_last, rate = time.perf_counter(), start, 0.0
         step, watch = start, None
         for step in range(start + 1, spec.total_steps + 1):
+            if stop is not None and stop.is_set():
+                raise StageStopped(f"{spec.name} stopped before step {step} of {workdir}")
             batch, data_state = next(batches)
             state, metrics = train_step(state, batch, rng)
             # The finiteness of every term is kept on the device (no host sync per step) and

@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import json
 import pathlib
+import threading
 import warnings
 from collections.abc import Callable
 
@@ -295,6 +296,7 @@ def _stage_spec(
     init_params: Callable | None = None,
     manifest: dict | None = None,
     allow_config_change: bool = False,
+    label: str = "",
 ) -> loop.StageSpec:
     t = config.train
     online = t.online_pdm_targets
@@ -322,7 +324,7 @@ def _stage_spec(
         return {"val_pdms": summary["pdms"], **{f"val_{k}": v for k, v in summary.items()}}
 
     return loop.StageSpec(
-        name=f"stage {stage}",
+        name=f"stage {stage}" + (f" ({label})" if label else ""),
         make_model=lambda rngs: cf.ChainFlow(model_cfg, rngs=rngs),
         trainable=cf.trainable_filter(model_cfg, stage),
         loss_fn=functools.partial(loss, online_targets=online),
@@ -360,21 +362,37 @@ def train_stages(
     run_dir: pathlib.Path,
     manifest: dict,
     stage_one: loop.StageResult | None,
+    *,
+    stage_two: bool = True,
+    label: str = "",
+    stop: threading.Event | None = None,
 ) -> tuple[loop.StageResult, loop.StageResult | None, cf.ChainFlowConfig]:
-    """Stage I (unless given), then stage II if the model has a Flow. Returns both results
-    and the model config for the data set (`for_dataset`)."""
+    """Stage I (unless given), then stage II if the model has a Flow (and `stage_two`).
+    Returns both results and the model config for the data set (`for_dataset`). `label`
+    names the stages in progress bars and errors (e.g. the run's row); `stop`: see
+    `loop.run_stage`."""
     model_cfg = for_dataset(config.model, manifest, config.data)
     cfg1 = dataclasses.replace(model_cfg, use_flow=False)
-    kw = {"manifest": manifest, "allow_config_change": config.allow_config_change}
+    kw = {"manifest": manifest, "allow_config_change": config.allow_config_change,
+          "label": label}  # fmt: skip
     if stage_one is None:
         spec1 = _stage_spec(config, cfg1, 1, config.train.stage1_steps, **kw)
-        stage_one = loop.run_stage(spec1, run_dir / "stage1")
-    stage_two = None
-    if model_cfg.use_flow and config.train.stage2_steps > 0:
+        stage_one = loop.run_stage(spec1, run_dir / "stage1", stop=stop)
+    result_two = None
+    if stage_two and model_cfg.use_flow and config.train.stage2_steps > 0:
         init = stage_two_init(stage_one)
         spec = _stage_spec(config, model_cfg, 2, config.train.stage2_steps, init, **kw)
-        stage_two = loop.run_stage(spec, run_dir / "stage2")
-    return stage_one, stage_two, model_cfg
+        result_two = loop.run_stage(spec, run_dir / "stage2", stop=stop)
+    return stage_one, result_two, model_cfg
+
+
+def lower_stage_two(config: RunConfig, manifest: dict) -> jax.stages.Lowered:
+    """`config`'s stage-II train step lowered from shapes alone (`loop.lower_stage`): its
+    `.compile()`, e.g. in a thread while stage I trains, fills the persistent compilation
+    cache that stage II then loads the program from."""
+    model_cfg = for_dataset(config.model, manifest, config.data)
+    spec = _stage_spec(config, model_cfg, 2, max(config.train.stage2_steps, 1), manifest=manifest)
+    return loop.lower_stage(spec)
 
 
 class ConfigChangedError(ValueError):

@@ -52,14 +52,16 @@ def init_train_state(
     seed: int,
     min_fsdp_size: int = 2**14,
     init_params: Callable[[nnx.State, nnx.State], tuple[nnx.State, nnx.State]] | None = None,
+    abstract: bool = False,
 ) -> tuple[nnx.GraphDef, TrainState, Any]:
     """Build the model and optimiser state straight into their target shardings.
 
     `jax.eval_shape` traces the initialiser once to get shapes; the FSDP shardings derived
     from them are then the `out_shardings` of the jitted initialiser, so no full copy of a
     big parameter ever lives on one device. `init_params(params, frozen)` may rewrite the
-    fresh state inside the initialiser (e.g. to start stage II from stage I).
-    Returns (graphdef, state, state_shardings).
+    fresh state inside the initialiser (e.g. to start stage II from stage I). `abstract`:
+    the state as `jax.ShapeDtypeStruct`s only (nothing is computed), e.g. to compile a
+    train step ahead. Returns (graphdef, state, state_shardings).
     """
     graphdef_box: list[nnx.GraphDef] = []
 
@@ -75,8 +77,14 @@ def init_train_state(
         return TrainState(jnp.zeros((), jnp.int32), params, frozen, tx.init(params))
 
     key = jax.random.key(seed)
-    abstract = jax.eval_shape(init, key)
-    shardings = shd.fsdp_shardings(abstract, mesh, min_fsdp_size)
+    shapes = jax.eval_shape(init, key)
+    shardings = shd.fsdp_shardings(shapes, mesh, min_fsdp_size)
+    if abstract:
+        state = jax.tree.map(
+            lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s, weak_type=x.weak_type),
+            shapes, shardings,
+        )  # fmt: skip
+        return graphdef_box[0], state, shardings
     state = jax.jit(init, out_shardings=shardings)(key)
     return graphdef_box[0], state, shardings
 
