@@ -645,7 +645,7 @@ def test_a_stage_lowered_ahead_is_the_program_the_stage_compiles(tiny_data, tmp_
     """`loop.lower_stage` (shapes only: no state, no step) gives the very program that
     `run_stage` compiles from its state and prefetched batch (`loop._set_up`,
     `DevicePrefetch`), so a compile ahead fills the compilation cache the stage reads.
-    The real tiny stage II: its batch holds an int64 scene id and its Chain a scan."""
+    The real tiny stage I: its batch holds an int64 scene id and its Chain a scan."""
     from cfjax.training import loop
 
     manifest = R.read_manifest(tiny_data)
@@ -653,7 +653,7 @@ def test_a_stage_lowered_ahead_is_the_program_the_stage_compiles(tiny_data, tmp_
     config = dataclasses.replace(
         config, train=dataclasses.replace(config.train, online_pdm_targets=False)
     )  # the PDM score would be most of the tracing time
-    spec = R.stage_spec(config, manifest, 2, validate=False)
+    spec = R.stage_spec(config, manifest, 1, validate=False)
     ahead = loop.lower_stage(spec).as_text()
     mesh, _, _, state, _, train_step = loop._set_up(spec, None)
     batch, _ = next(loop.DevicePrefetch(spec.make_data(), mesh, 0, 1))
