@@ -311,7 +311,8 @@ def test_flipped_byte_falls_back_with_a_warning(finished, tmp_path):
         restored = ckpt.restore_latest(state)
     assert restored.step == 4
     # Usually the digest finds it ("checksum mismatch"); in one full-suite run on a loaded
-    # host the restore failed another way first (not reproduced alone): a fallback either way.
+    # host the warning gave another reason (not reproduced alone, cause not found). The
+    # fallback to step 4 is what must hold; the warnings are printed if it does not.
     said = [str(w.message) for w in caught]
     assert any("(step 6) is unreadable (" in m for m in said), said
 
