@@ -62,8 +62,9 @@ ROW_LABELS = {"bev_vlm": "BEV + VLM", "bev": "BEV"}
 
 
 def rows_side_by_side() -> bool:
-    """Whether the main job runs its rows (the two stage IIs, each with its evaluation, and
-    the baselines' evaluation) in threads side by side: with one device in one process.
+    """Whether the main job can run its rows (the two stage IIs, each with its evaluation,
+    and the baselines' evaluation) in threads side by side, when asked (`--side-by-side`):
+    with one device in one process.
 
     Why: at the main job's shapes one train step keeps a CPU's cores only partly busy, and
     a compile keeps one; two rows side by side fill the cores. Not with several devices or

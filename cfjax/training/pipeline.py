@@ -391,7 +391,7 @@ def lower_stage_two(config: RunConfig, manifest: dict) -> jax.stages.Lowered:
     `.compile()`, e.g. in a thread while stage I trains, fills the persistent compilation
     cache that stage II then loads the program from."""
     model_cfg = for_dataset(config.model, manifest, config.data)
-    spec = _stage_spec(config, model_cfg, 2, max(config.train.stage2_steps, 1), manifest=manifest)
+    spec = _stage_spec(config, model_cfg, 2, config.train.stage2_steps, manifest=manifest)
     return loop.lower_stage(spec)
 
 
