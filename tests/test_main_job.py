@@ -60,8 +60,9 @@ def test_main_job_writes_both_tables_with_every_method(job):
                         "chain_only_stage_i_00.png"], pictures  # fmt: skip
     timings = json.loads((run_dir / "timings.json").read_text())
     assert timings["total"] >= timings["stage I"] + timings["rows"] > 0
-    for row in ("BEV + VLM", "BEV", "baselines"):  # in turn, the default
-        assert 0 < timings[f"{row} (in turn)"] <= timings["rows"], timings
+    # one device in one process: the rows after stage I ran side by side
+    for row in ("BEV + VLM", "BEV", "baselines"):
+        assert 0 < timings[f"{row} (side by side)"] <= timings["rows"], timings
 
 
 def test_models_blind_to_the_fact_are_right_on_at_most_half_of_the_twins(job):

@@ -133,3 +133,46 @@ def test_merge_pure_copies_matching_paths():
     assert copied == ["a/w"]
     np.testing.assert_array_equal(out["a"]["w"], 1.0)
     np.testing.assert_array_equal(out["b"], 0.0)
+
+
+def test_two_checkpointers_saving_at_once_in_two_threads(tmp_path):
+    # Two stages trained side by side in one process save at the same steps. Orbax numbers
+    # every save with one process-wide counter, so two saves in flight at once read each
+    # other's numbers and remove each other's temporary folders; the Checkpointers must
+    # keep them apart while each write still runs beside its own thread's work.
+    import threading
+
+    rounds = 8
+    barrier = threading.Barrier(2, timeout=600)
+    errors: dict[str, BaseException] = {}
+    trees = {
+        name: {"w": np.full((64, 64), offset, np.float32), "b": np.arange(33.0) + offset}
+        for name, offset in (("x", 1.0), ("y", -1.0))
+    }
+
+    def saves(name):
+        try:
+            with ck.Checkpointer(tmp_path / name, keep=rounds) as ckpt:
+                for step in range(1, rounds + 1):
+                    barrier.wait()
+                    tree = jax.tree.map(lambda a, s=step: jnp.asarray(a * s), trees[name])
+                    ckpt.save(step, tree, {"pos": step}, {"name": name})
+        except BaseException as err:  # noqa: BLE001 - reported below, naming the thread
+            errors[name] = err
+            barrier.abort()
+
+    threads = [threading.Thread(target=saves, args=(n,), name=f"saver {n}") for n in trees]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=600)
+        assert not t.is_alive(), f"{t.name} did not finish in 600 s"
+    assert not errors, f"saves failed: {errors!r}"
+    for name, tree in trees.items():
+        with ck.Checkpointer(tmp_path / name) as ckpt:
+            assert ckpt.steps() == list(range(1, rounds + 1))
+            got = ckpt.restore_latest(jax.tree.map(jnp.asarray, tree))
+            assert got.step == rounds and got.data_state == {"pos": rounds}
+            for a, b in zip(jax.tree.leaves(tree), jax.tree.leaves(got.train_state)):
+                np.testing.assert_array_equal(np.asarray(b), a * rounds)
+        assert not list((tmp_path / name).glob("*orbax-checkpoint-tmp*")), name

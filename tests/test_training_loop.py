@@ -132,13 +132,6 @@ def test_a_stage_told_to_stop_keeps_its_checkpoints_and_resumes_to_the_same_resu
         np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.xfail(
-    reason="known bug: two stages saving orbax checkpoints at once in two threads can fail "
-    "('Directory not empty' on a .orbax-checkpoint-tmp folder); why the main job's "
-    "side-by-side rows are opt-in",
-    raises=OSError,
-    strict=False,
-)
 def test_stages_side_by_side_train_exactly_as_in_turn(tmp_path):
     from cfjax.experiments.main import run_tasks
 

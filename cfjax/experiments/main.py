@@ -9,13 +9,12 @@
    "Chain + DiT"), trained and evaluated with the VLM states withheld (every VLM token masked
    out, `--data.withhold-vlm`). The two differ only in that input: same architecture, same
    initialisation, data order and noise; and one compiled train step and planner serve both
-   (the second loads it from the compilation cache; side by side, it compiles ahead, beside
-   stage I);
+   (compiled once, ahead, beside stage I, and loaded from the compilation cache);
 3. evaluate on the test split and on the twin split with the JAX PDM score and print two
    tables: constant-velocity baseline, Chain only (stage I), Chain + Flow (BEV), Chain + Flow
-   (BEV + VLM). `--side-by-side` (experimental) runs the rows after stage I (each stage II
-   with its evaluation, and the baselines' evaluation) side by side in threads with one
-   device in one process (`run_tasks`), with the same tables. The test table adds the
+   (BEV + VLM). With one device in one process the rows after stage I (each stage II with its
+   evaluation, and the baselines' evaluation) run side by side in threads (`run_tasks`;
+   `--in-turn` runs them one after another, with the same tables). The test table adds the
    extended score's columns (traffic-light and closed-road compliance,
    `cfjax.metrics.extended`) beside the NAVSIM v1 PDMS; the twin table gives each method's
    decision accuracy per fact (a plan blind to the fact is right on at most half of the
@@ -62,9 +61,8 @@ ROW_LABELS = {"bev_vlm": "BEV + VLM", "bev": "BEV"}
 
 
 def rows_side_by_side() -> bool:
-    """Whether the main job can run its rows (the two stage IIs, each with its evaluation,
-    and the baselines' evaluation) in threads side by side, when asked (`--side-by-side`):
-    with one device in one process.
+    """Whether the main job runs its rows (the two stage IIs, each with its evaluation, and
+    the baselines' evaluation) in threads side by side: with one device in one process.
 
     Why: at the main job's shapes one train step keeps a CPU's cores only partly busy, and
     a compile keeps one; two rows side by side fill the cores. Not with several devices or
@@ -166,15 +164,14 @@ def stage_one_reads_vlm(model) -> bool:
 
 def main_job(
     run_dir: str = "runs/main", overwrite: bool = False, allow_config_change: bool = False,
-    side_by_side: bool | None = False, **overrides,
+    side_by_side: bool | None = None, **overrides,
 ) -> dict:  # fmt: skip
     """The whole job in `run_dir` (see the module docstring); `overrides` replace fields of
     the quickstart config by section, e.g. `train={"stage1_steps": 10}`, `model={"ddim_steps":
     2, "flow__num_blocks": 2}` (`configs.with_model`). Returns {split: {method: summary}}
     for "test" and, when the data set has a twin split, "twin". side_by_side: run the rows
-    after stage I in threads side by side (None: where `rows_side_by_side()`); the tables
-    are the same either way. Off by default: two stages saving checkpoints at the same time
-    in two threads have failed in orbax (a tmp folder "not empty"), so it stays opt-in."""
+    after stage I in threads side by side (default `rows_side_by_side()`); the tables are
+    the same either way."""
     import jax
     from flax import nnx
 
@@ -329,10 +326,9 @@ def main(argv: list[str] | None = None) -> int:
         help="the synthetic data set's folder (default data/synth; generated if missing)",
     )  # fmt: skip
     parser.add_argument(
-        "--side-by-side", action="store_true",
-        help="experimental: train and evaluate the rows after stage I side by side in threads "
-        "(with one device in one process; the tables are the same). Not the default: two "
-        "stages saving checkpoints at once can fail in orbax (a race, under investigation)",
+        "--in-turn", action="store_true",
+        help="train and evaluate the rows after stage I one after another, not side by side "
+        "in threads (the default with one device in one process); the tables are the same",
     )  # fmt: skip
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     from cfjax.experiments.launch import distributed_from_env, exit_code
@@ -353,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
     return exit_code(
         main_job, args.run_dir, overwrite=args.overwrite,
         allow_config_change=args.allow_config_change,
-        side_by_side=None if args.side_by_side else False, **overrides,
+        side_by_side=False if args.in_turn else None, **overrides,
     )  # fmt: skip
 
 

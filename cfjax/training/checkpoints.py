@@ -49,6 +49,7 @@ import pathlib
 import shutil
 import threading
 import warnings
+import weakref
 from collections.abc import Sequence
 from typing import Any
 
@@ -407,6 +408,16 @@ _RETRAIN = (
 )
 
 
+# Orbax numbers every save with one process-wide operation counter, which its writer threads
+# read back while the save is in flight. Two saves in flight at once in one process (two stages
+# trained side by side in threads) read each other's numbers and remove each other's temporary
+# folders. So a save starts only once every other Checkpointer's save in this process has
+# finished (`_ONE_SAVE` makes the check and the start one step); each write still runs in the
+# background of its own training.
+_ONE_SAVE = threading.Lock()
+_OPEN: weakref.WeakSet = weakref.WeakSet()
+
+
 class Checkpointer:
     """Wraps `ocp.CheckpointManager` with cfjax's items, retention, checks and resume rules.
 
@@ -414,6 +425,9 @@ class Checkpointer:
     only the process that is about to write should ask for it (never a reader looking at a
     folder another process is writing). Use it as a context manager, or call `close`, so that
     a save in flight is waited for.
+
+    Several Checkpointers may be open at once in one process, each in its own thread and
+    folder; their saves are then written one after another (a save waits for the others').
     """
 
     def __init__(self, directory: str | pathlib.Path, keep: int = 3, cleanup_tmp: bool = False):
@@ -433,6 +447,7 @@ class Checkpointer:
         )
         self._pending: int | None = None  # the step whose save is in flight
         self._held: _HeldThreadErrors | None = None
+        _OPEN.add(self)
 
     def __enter__(self) -> Checkpointer:
         return self
@@ -552,23 +567,40 @@ class Checkpointer:
             "config": _json_digest(config),
         }
         self._forget_metrics(step)  # a stale record of a step moved aside earlier
-        self._held = _HeldThreadErrors().__enter__()
-        self._pending = step
-        try:
-            self.manager.save(
-                step,
-                args=ocp.args.Composite(
-                    train_state=ocp.args.PyTreeSave(to_named(train_state)),
-                    data=ocp.args.JsonSave(data_state),
-                    config=ocp.args.JsonSave(config),
-                    checksums=ocp.args.JsonSave(checksums),
-                ),
-                force=True,
-            )
-        except Exception as err:  # noqa: BLE001 - orbax / tensorstore raise bare Exceptions
-            self._failed(err)
+        with _ONE_SAVE:
+            for other in list(_OPEN):
+                if other is not self:
+                    other._wait_from_another_thread()
+            self._held = _HeldThreadErrors().__enter__()
+            self._pending = step
+            try:
+                self.manager.save(
+                    step,
+                    args=ocp.args.Composite(
+                        train_state=ocp.args.PyTreeSave(to_named(train_state)),
+                        data=ocp.args.JsonSave(data_state),
+                        config=ocp.args.JsonSave(config),
+                        checksums=ocp.args.JsonSave(checksums),
+                    ),
+                    force=True,
+                )
+            except Exception as err:  # noqa: BLE001 - orbax / tensorstore raise bare Exceptions
+                self._failed(err)
         if metrics:
             self.record_metrics(step, metrics)
+
+    def _wait_from_another_thread(self) -> None:
+        """Wait for this Checkpointer's save in flight from a thread that does not own it.
+
+        Its write error, if any, is left to its owner: orbax raises a save's error once in
+        every thread that waits for it, so the owner still gets it at its own wait.
+        """
+        if self._pending is None:
+            return
+        try:
+            self.manager.wait_until_finished()
+        except Exception:  # noqa: BLE001, S110 - raised again in the owner's thread
+            pass
 
     def wait_until_finished(self) -> None:
         """Wait for the save in flight, if any; a write error is raised here (a full disk as
@@ -861,6 +893,7 @@ class Checkpointer:
         try:
             self.wait_until_finished()
         finally:
+            _OPEN.discard(self)
             self.manager.close()
 
 
