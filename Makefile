@@ -4,6 +4,12 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export JAX_PLATFORMS ?= cpu
+# XLA's CPU runtime allocates each program's temporaries afresh on every call (hundreds of MB
+# for a train step), and glibc maps them with 4 KiB pages: a stage-II step of the main job
+# took ~37,000 page faults, ~18 % of its CPU time in the kernel. Transparent huge pages for
+# malloc's mappings cut the faults ~80x; the computed numbers are unchanged. Ignored where
+# glibc < 2.35 or the kernel has no transparent huge pages.
+export GLIBC_TUNABLES ?= glibc.malloc.hugetlb=1
 
 .PHONY: install test lint train clean
 
