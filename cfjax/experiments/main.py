@@ -9,7 +9,8 @@
    "Chain + DiT"), trained and evaluated with the VLM states withheld (every VLM token masked
    out, `--data.withhold-vlm`). The two differ only in that input: same architecture, same
    initialisation, data order and noise; and one compiled train step and planner serve both
-   (compiled once, ahead, beside stage I, and loaded from the compilation cache);
+   (compiled once, ahead, beside stage I, and loaded from the compilation cache; with
+   `--in-turn` the first stage II compiles it and the second loads it);
 3. evaluate on the test split and on the twin split with the JAX PDM score and print two
    tables: constant-velocity baseline, Chain only (stage I), Chain + Flow (BEV), Chain + Flow
    (BEV + VLM). With one device in one process the rows after stage I (each stage II with its
