@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import warnings
 
 import jax
@@ -140,8 +141,6 @@ def test_two_checkpointers_saving_at_once_in_two_threads(tmp_path):
     # every save with one process-wide counter, so two saves in flight at once read each
     # other's numbers and remove each other's temporary folders; the Checkpointers must
     # keep them apart while each write still runs beside its own thread's work.
-    import threading
-
     rounds = 8
     barrier = threading.Barrier(2, timeout=600)
     errors: dict[str, BaseException] = {}

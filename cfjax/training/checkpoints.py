@@ -416,6 +416,7 @@ _RETRAIN = (
 # background of its own training.
 _ONE_SAVE = threading.Lock()
 _OPEN: weakref.WeakSet = weakref.WeakSet()
+_OPEN_LOCK = threading.Lock()  # a set is not safe to change while another thread lists it
 
 
 class Checkpointer:
@@ -447,7 +448,8 @@ class Checkpointer:
         )
         self._pending: int | None = None  # the step whose save is in flight
         self._held: _HeldThreadErrors | None = None
-        _OPEN.add(self)
+        with _OPEN_LOCK:
+            _OPEN.add(self)
 
     def __enter__(self) -> Checkpointer:
         return self
@@ -568,9 +570,10 @@ class Checkpointer:
         }
         self._forget_metrics(step)  # a stale record of a step moved aside earlier
         with _ONE_SAVE:
-            for other in list(_OPEN):
-                if other is not self:
-                    other._wait_from_another_thread()
+            with _OPEN_LOCK:
+                others = [c for c in _OPEN if c is not self]
+            for other in others:
+                other._wait_from_another_thread()
             self._held = _HeldThreadErrors().__enter__()
             self._pending = step
             try:
@@ -893,7 +896,8 @@ class Checkpointer:
         try:
             self.wait_until_finished()
         finally:
-            _OPEN.discard(self)
+            with _OPEN_LOCK:
+                _OPEN.discard(self)
             self.manager.close()
 
 
